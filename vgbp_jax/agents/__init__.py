@@ -1,0 +1,17 @@
+"""Agents: each a bundle of pure init / act / observe / end_of_trial functions (see base.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from vgbp_jax.agents import vgbp
+from vgbp_jax.agents.base import Agent, Transition
+
+BUILDERS = {"vgbp-lstd": vgbp.make}
+
+
+def make(static: dict[str, Any], env) -> Agent:
+    return BUILDERS[static["algorithm"]](static, env)
+
+
+__all__ = ["Agent", "Transition", "make"]

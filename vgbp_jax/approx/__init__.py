@@ -1,0 +1,1 @@
+"""Function approximators: normalised RBF network, LLR memory, LSTD(lambda)."""

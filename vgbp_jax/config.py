@@ -1,0 +1,298 @@
+"""Experiment configuration: one schema that checks every key before anything is compiled.
+
+An experiment is a TOML file (``sweeps/NAME.toml``). Its keys are dotted paths into the file:
+``gamma`` is top level, ``critic.lambda`` is the key ``lambda`` of the table ``[critic]``. Every key
+is declared here with its type, range and whether it is *static*. Static settings change array
+shapes or the program itself (numbers of RBFs, memory size N, neighbours K, the algorithm) and
+select a compiled program; all the others are traced arrays, so a sweep over them is a vmap axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+
+from vgbp_jax.approx.llr import REPLACEMENT_RULES
+from vgbp_jax.approx.lstd import SOLVERS
+from vgbp_jax.envs import REGISTRY as ENVS
+
+ALGORITHMS = ("vgbp-lstd",)
+
+
+class ConfigError(ValueError):
+    """A bad experiment name, key, type or value; the CLI reports it in one line, status 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """Declaration of one configuration key."""
+
+    kind: str  # "float", "int", "bool", "str", or a list of those: "float[]", "int[]", "bool[]"
+    default: Any
+    static: bool = False
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple | None = None
+    doc: str = ""
+
+    def check(self, key: str, value: Any) -> Any:
+        """Return ``value`` normalised to its kind, or raise ConfigError naming the key."""
+        if self.kind.endswith("[]"):
+            if not isinstance(value, list | tuple):
+                raise ConfigError(f"{key}: expected a list of {self.kind[:-2]}s, got {value!r}")
+            item = dataclasses.replace(self, kind=self.kind[:-2])
+            return [item.check(f"{key}[{i}]", v) for i, v in enumerate(value)]
+        value = _coerce(key, self.kind, value)
+        if self.choices is not None and value not in self.choices:
+            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(str, self.choices))}")
+        if self.kind in ("float", "int"):
+            if not math.isfinite(value):
+                raise ConfigError(f"{key}: must be finite, got {value!r}")
+            if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
+                raise ConfigError(f"{key}: {value!r} is out of range, {self._range()}")
+            if self.hi is not None and (value > self.hi or (self.hi_open and value == self.hi)):
+                raise ConfigError(f"{key}: {value!r} is out of range, {self._range()}")
+        return value
+
+    def _range(self) -> str:
+        left = "(" if self.lo_open or self.lo is None else "["
+        right = ")" if self.hi_open or self.hi is None else "]"
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        return f"expected a value in {left}{lo}, {hi}{right}"
+
+
+def _coerce(key: str, kind: str, value: Any) -> Any:
+    ok = {
+        "float": isinstance(value, int | float) and not isinstance(value, bool),
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+    }[kind]
+    if not ok:
+        raise ConfigError(f"{key}: expected {'an' if kind == 'int' else 'a'} {kind}, got {value!r}")
+    return float(value) if kind == "float" else value
+
+
+POSITIVE = dict(lo=0.0, lo_open=True)
+NONNEGATIVE = dict(lo=0.0)
+
+
+def _env_settings(name: str) -> dict[str, Setting]:
+    """One key ``env.FIELD`` for every field of the environment's parameter dataclass."""
+    bounds = {
+        "inertia": POSITIVE,
+        "mass": POSITIVE,
+        "gravity": NONNEGATIVE,
+        "length": POSITIVE,
+        "damping": NONNEGATIVE,
+        "resistance": POSITIVE,
+        "dt": POSITIVE,
+        "max_speed": POSITIVE,
+        "a_max": POSITIVE,
+        "q": NONNEGATIVE,
+        "p": POSITIVE,  # eq. (42) divides by P
+        "substeps": dict(lo=1, hi=1000),
+        "steps": dict(lo=1, hi=100_000),
+    }
+    out = {}
+    for f in dataclasses.fields(ENVS[name].params_type):
+        default = f.default
+        kind = {float: "float", int: "int", tuple: "float[]"}[type(default)]
+        default = list(default) if kind == "float[]" else default
+        out[f"env.{f.name}"] = Setting(
+            kind, default, static=bool(f.metadata.get("static")), **bounds.get(f.name, {})
+        )
+    return out
+
+
+def schema(env_name: str = "pendulum") -> dict[str, Setting]:
+    """Every key an experiment may set, with the paper's pendulum VGBP-LSTD values as defaults."""
+    s = {
+        "experiment": Setting("str", "experiment", static=True, doc="name written to summary.json"),
+        "algorithm": Setting("str", "vgbp-lstd", static=True, choices=ALGORITHMS),
+        "seeds": Setting("int", 20, static=True, lo=1, hi=1_000_000, doc="number of seeds"),
+        "seed": Setting("int", 0, static=True, lo=0, hi=2**31 - 1, doc="first seed index"),
+        "trials": Setting("int", 200, static=True, lo=1, hi=1_000_000),
+        "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
+        "env.name": Setting("str", "pendulum", static=True, choices=tuple(ENVS)),
+        # Critic: LSTD(lambda) over a normalised RBF grid, eqs. (23)-(25), (36)-(39).
+        "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
+        "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
+        "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
+        "critic.rbf.counts": Setting("int[]", [20, 20], static=True, lo=1, hi=10_000),
+        "critic.rbf.low": Setting("float[]", [-math.pi, -25.0]),
+        "critic.rbf.high": Setting("float[]", [math.pi, 25.0]),
+        # Process model: LLR, eqs. (20)-(22), (32); Table II.
+        "model.memory": Setting("int", 2500, static=True, lo=1, hi=10_000_000, doc="N"),
+        "model.neighbours": Setting("int", 30, static=True, lo=1, hi=10_000_000, doc="K"),
+        "model.scaling": Setting("float[]", [1.0, 0.1, 1.0], **NONNEGATIVE, doc="diag(W)"),
+        "model.ridge": Setting("float", 1e-6, **POSITIVE),
+        "model.replace": Setting("str", "nearest", static=True, choices=REPLACEMENT_RULES),
+        # Exploration, eq. (31) and Section VI-A.2.
+        "explore.sigma": Setting("float", 1.0, **NONNEGATIVE, doc="std of epsilon"),
+        "explore.every": Setting("int", 3, lo=1, hi=1_000_000, doc="explore once every n steps"),
+    }
+    s.update(_env_settings(env_name))
+    return s
+
+
+def flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested TOML tables to dotted keys; lists stay values."""
+    out = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def unflatten(flat: dict[str, Any]) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def sweeps_dirs() -> list[Path]:
+    """Where experiment names are looked up: ./sweeps, then the copy shipped with the package."""
+    here = Path(__file__).resolve().parent
+    return [Path.cwd() / "sweeps", here / "sweeps", here.parent / "sweeps"]
+
+
+def resolve(name: str) -> Path:
+    """An experiment name (file in sweeps/ without .toml) or a path to a TOML file."""
+    path = Path(name)
+    if path.suffix == ".toml" or path.parent != Path("."):
+        if path.is_file():
+            return path
+        raise ConfigError(f"experiment file {name} does not exist")
+    for d in sweeps_dirs():
+        if (d / f"{name}.toml").is_file():
+            return d / f"{name}.toml"
+    known = sorted({p.stem for d in sweeps_dirs() if d.is_dir() for p in d.glob("*.toml")})
+    hint = difflib.get_close_matches(name, known, n=1)
+    extra = f"; did you mean {hint[0]!r}?" if hint else f"; known: {', '.join(known) or 'none'}"
+    raise ConfigError(f"unknown experiment {name!r}{extra}")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` with VALUE in TOML syntax (``0.5``, ``[1, 0.1, 1]``, ``true``); anything that
+    is not valid TOML is taken as a bare string (``solver=solve``)."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set expects KEY=VALUE, got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def validate(flat: dict[str, Any]) -> dict[str, Any]:
+    """Check keys, types and ranges and fill defaults; returns the complete configuration."""
+    env_name = flat.get("env.name", "pendulum")
+    if env_name not in ENVS:
+        raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
+    sch = schema(env_name)
+    for key in flat:
+        if key not in sch:
+            hint = difflib.get_close_matches(key, list(sch), n=1)
+            raise ConfigError(
+                f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "")
+            )
+    cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
+    _check_consistency(cfg)
+    return cfg
+
+
+def _check_consistency(cfg: dict[str, Any]) -> None:
+    env = ENVS[cfg["env.name"]]
+    d, a = env.state_dim, env.action_dim
+    lengths = {
+        "critic.rbf.counts": d,
+        "critic.rbf.low": d,
+        "critic.rbf.high": d,
+        "model.scaling": d + a,
+        "env.q": d,
+        "env.p": a,
+        "env.s0": d,
+    }
+    for key, n in lengths.items():
+        if key in cfg and len(cfg[key]) != n:
+            raise ConfigError(f"{key}: expected {n} values, got {len(cfg[key])}")
+    for i, (lo, hi) in enumerate(zip(cfg["critic.rbf.low"], cfg["critic.rbf.high"], strict=True)):
+        if not lo < hi:
+            raise ConfigError(f"critic.rbf.low[{i}] must be below critic.rbf.high[{i}]")
+    if cfg["model.neighbours"] > cfg["model.memory"]:
+        raise ConfigError(
+            f"model.neighbours: K = {cfg['model.neighbours']} exceeds the memory size "
+            f"N = {cfg['model.memory']}"
+        )
+    p = math.prod(cfg["critic.rbf.counts"])
+    if p > 20_000:
+        raise ConfigError(f"critic.rbf.counts: {p} basis functions is more than 20000")
+
+
+def load(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Read an experiment TOML, apply overrides (dotted keys) and validate."""
+    path = resolve(name)
+    try:
+        table = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    flat = flatten(table)
+    flat.setdefault("experiment", path.stem)
+    flat.update(overrides or {})
+    return validate(flat)
+
+
+def static_part(cfg: dict[str, Any]) -> tuple:
+    """The hashable settings that select a compiled program."""
+    sch = schema(cfg["env.name"])
+    skip = ("experiment", "seeds", "seed")  # names and seed indices never change the program
+    return tuple(
+        (k, tuple(v) if isinstance(v, list) else v)
+        for k, v in sorted(cfg.items())
+        if sch[k].static and k not in skip
+    )
+
+
+def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
+    """The settings that enter the program as arrays, as a nested dict (env.* excluded: see
+    ``env_params``)."""
+    dtype = dtype or jnp.result_type(float)
+    sch = schema(cfg["env.name"])
+    flat = {}
+    for k, v in cfg.items():
+        if sch[k].static or k.startswith("env."):
+            continue
+        kind = sch[k].kind.rstrip("[]")
+        flat[k] = jnp.asarray(v, dtype=jnp.int32 if kind == "int" else dtype)
+    return unflatten(flat)
+
+
+def env_params(cfg: dict[str, Any], dtype=None):
+    """The environment's parameter dataclass with traced fields as arrays."""
+    dtype = dtype or jnp.result_type(float)
+    env_cls = ENVS[cfg["env.name"]]
+    fields = {}
+    for f in dataclasses.fields(env_cls.params_type):
+        v = cfg[f"env.{f.name}"]
+        fields[f.name] = v if f.metadata.get("static") else jnp.asarray(v, dtype)
+    return env_cls.params_type(**fields)

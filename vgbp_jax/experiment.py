@@ -1,0 +1,159 @@
+"""The generic experiment loop, built as one jitted program.
+
+A run (one seed of one configuration) is ``trials`` trials of ``env.steps`` steps. The program scans
+over trials; inside each trial it vmaps one trial over the run axis (every seed, and later every
+sweep point), and a trial scans over steps. ``vmap(scan)`` and ``scan(vmap)`` are the same
+computation, but with the run axis inside, the per-trial progress callback fires once per trial
+for the whole batch, not once per run.
+
+Randomness: run ``seed`` gets the key ``fold_in(PRNGKey(0), seed)``; everything it draws derives
+from that key alone, so a seed gives the same numbers alone or in a batch of any size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgbp_jax import agents, config, envs
+from vgbp_jax.agents.base import Agent, Transition
+
+ROOT_SEED = 0
+
+
+def run_keys(seeds) -> jax.Array:
+    """One PRNG key per seed index; depends on the index only."""
+    root = jax.random.PRNGKey(ROOT_SEED)
+    return jax.vmap(lambda s: jax.random.fold_in(root, s))(jnp.asarray(seeds, jnp.uint32))
+
+
+def make_trial(env, agent: Agent, steps: int) -> Callable:
+    """One trial of one run: reset, ``steps`` interactions, the agent's end-of-trial update.
+
+    Returns (agent_state, return), the return being the undiscounted sum of rewards of the trial.
+    """
+
+    def trial(agent_state, key, hp):
+        env_p = hp["env"]
+        k_reset, k_first, k_steps = jax.random.split(key, 3)
+        obs, env_state = env.reset(k_reset, env_p)
+        action = agent.act(agent_state, obs, k_first, jnp.int32(0), hp)
+        alive = jnp.ones((), obs.dtype)  # 0 once the trial has reached a terminal state
+
+        def step(carry, xs):
+            agent_state, env_state, obs, action, alive = carry
+            k, key = xs
+            k_env, k_obs, k_act = jax.random.split(key, 3)
+            obs_next, env_state, r, _done, info = env.step(k_env, env_state, action, env_p)
+            terminal = info.get("terminal", jnp.zeros((), bool)).astype(obs.dtype)
+            applied = jnp.clip(action, -env_p.a_max, env_p.a_max)
+            tr = Transition(obs, applied, r * alive, obs_next, terminal, alive)
+            agent_state = agent.observe(agent_state, tr, k_obs, hp)
+            action = agent.act(agent_state, obs_next, k_act, k + 1, hp)
+            alive = alive * (1.0 - terminal)
+            return (agent_state, env_state, obs_next, action, alive), tr
+
+        xs = (jnp.arange(steps, dtype=jnp.int32), jax.random.split(k_steps, steps))
+        carry = (agent_state, env_state, obs, action, alive)
+        (agent_state, *_), traj = jax.lax.scan(step, carry, xs)
+        agent_state = agent.end_of_trial(agent_state, traj, hp)
+        return agent_state, jnp.sum(traj.r)
+
+    return trial
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """A compiled-on-demand batched experiment for one set of static settings."""
+
+    static: dict[str, Any]
+    env: Any
+    agent: Agent
+    fn: Callable  # jitted (keys[R], hp[R, ...]) -> (returns[R, trials], final agent states)
+
+    @property
+    def trials(self) -> int:
+        return self.static["trials"]
+
+    @property
+    def steps(self) -> int:
+        return self.static["env.steps"]
+
+
+def build(static: dict[str, Any], on_trial: Callable[[Any], None] | None = None) -> Program:
+    """Build the jitted program for ``static`` settings. ``on_trial(i)`` is called on the host after
+    each trial (for progress); ``None`` compiles the program without any callback."""
+    env, _ = envs.make(static["env.name"])
+    agent = agents.make(static, env)
+    trials, steps = static["trials"], static["env.steps"]
+    trial = jax.vmap(make_trial(env, agent, steps))
+
+    def program(keys, hp):
+        k_init, k_trials = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        state = jax.vmap(agent.init)(k_init, hp)
+        trial_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, trials))(k_trials), 1, 0)
+
+        def body(state, xs):
+            i, keys = xs
+            state, ret = trial(state, keys, hp)
+            if on_trial is not None:
+                jax.debug.callback(on_trial, i)
+            return state, ret
+
+        state, returns = jax.lax.scan(body, state, (jnp.arange(trials), trial_keys))
+        return returns.T, state
+
+    return Program(static, env, agent, jax.jit(program))
+
+
+def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
+    """The traced hyperparameters of ``cfg``, broadcast over ``n_runs`` runs."""
+    hp = config.traced_part(cfg, dtype)
+    hp["env"] = config.env_params(cfg, dtype)
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n_runs, *jnp.shape(x))), hp)
+
+
+@dataclasses.dataclass
+class RunResult:
+    returns: np.ndarray  # (seeds, trials)
+    seeds: np.ndarray
+    final_state: Any
+    compile_seconds: float
+    run_seconds: float
+    program: Program
+
+    @property
+    def seed_steps_per_second(self) -> float:
+        return self.returns.size * self.program.steps / self.run_seconds
+
+
+def run(
+    cfg: dict[str, Any],
+    on_trial: Callable[[Any], None] | None = None,
+    on_compiled: Callable[[], None] | None = None,
+) -> RunResult:
+    """Run every seed of a validated configuration as one compiled program.
+
+    ``on_trial(i)`` is called on the host after every trial of the batch, ``on_compiled()`` once
+    compilation is done and the run starts.
+    """
+    static = dict(config.static_part(cfg))
+    static = {k: list(v) if isinstance(v, tuple) else v for k, v in static.items()}
+    prog = build(static, on_trial)
+    seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
+    keys, hp = run_keys(seeds), batch_hp(cfg, len(seeds))
+    t0 = time.perf_counter()
+    compiled = prog.fn.lower(keys, hp).compile()
+    if on_compiled is not None:
+        on_compiled()
+    t1 = time.perf_counter()
+    returns, state = compiled(keys, hp)
+    returns = np.asarray(jax.block_until_ready(returns))
+    t2 = time.perf_counter()
+    return RunResult(returns, seeds, state, t1 - t0, t2 - t1, prog)

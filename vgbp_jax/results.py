@@ -1,0 +1,190 @@
+"""Labelled results, summary statistics and ``summary.json`` (the schema of DESIGN.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+from scipy import stats
+
+SUMMARY_KEYS = (
+    "experiment",
+    "env",
+    "algorithm",
+    "seeds",
+    "trials",
+    "trial_seconds",
+    "returns_mean",
+    "returns_min",
+    "returns_max",
+    "ci95_low",
+    "ci95_high",
+    "final_return_mean",
+    "final_return_ci95",
+    "convergence_trial",
+    "convergence_interaction_seconds",
+    "compile_seconds",
+    "run_seconds",
+    "seed_steps_per_second",
+    "config",
+    "versions",
+)
+
+
+def mean_ci95(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and the two-sided 95% Student-t confidence interval of the mean along ``axis``.
+
+    With a single sample the interval is undefined and returned as NaN.
+    """
+    x = np.asarray(x, float)
+    n = x.shape[axis]
+    mean = x.mean(axis)
+    if n < 2:
+        nan = np.full_like(mean, np.nan)
+        return mean, nan, nan
+    half = stats.t.ppf(0.975, n - 1) * x.std(axis, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def final_window(n_trials: int) -> int:
+    """The number of trials in 'the last 10%' (at least one)."""
+    return max(1, round(0.1 * n_trials))
+
+
+def convergence_trial(returns_mean: np.ndarray, final: float, window: int = 5) -> int | None:
+    """DESIGN.md's convergence: the first trial k (1-based) such that the 5-trial moving average of
+    the mean return, from k on, never drops below final - 0.05 |final|.
+
+    The moving average at trial k is the trailing mean of trials k-4 .. k (fewer at the start), so
+    the reported trial is one the learner has actually reached, not one that depends on the future.
+    """
+    r = np.asarray(returns_mean, float)
+    csum = np.concatenate([[0.0], np.cumsum(r)])
+    idx = np.arange(1, len(r) + 1)
+    lo = np.maximum(idx - window, 0)
+    moving = (csum[idx] - csum[lo]) / (idx - lo)
+    threshold = final - 0.05 * abs(final)
+    below = np.nonzero(moving < threshold)[0]
+    if len(below) == 0:
+        return 1
+    k = int(below[-1]) + 2  # first trial after the last one below the threshold
+    return k if k <= len(r) else None
+
+
+def dataset(returns: np.ndarray, seeds: np.ndarray, attrs: dict[str, Any]) -> xr.Dataset:
+    """Returns as an xarray Dataset with dims (seed, trial); ``seed`` holds the seed indices."""
+    _n_seeds, n_trials = returns.shape
+    ds = xr.Dataset(
+        {"returns": (("seed", "trial"), np.asarray(returns, np.float64))},
+        coords={
+            "seed": np.asarray(seeds, np.int32),
+            "trial": np.arange(1, n_trials + 1, dtype=np.int32),
+        },
+    )
+    ds["returns"].attrs.update(long_name="sum of rewards per trial", units="1")
+    ds.attrs.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in attrs.items()})
+    return ds
+
+
+def _none_if_nan(values) -> list:
+    return [None if not np.isfinite(v) else float(v) for v in np.atleast_1d(values)]
+
+
+def versions() -> dict[str, str]:
+    import jax
+    import jaxlib
+
+    from vgbp_jax import __version__
+
+    return {
+        "vgbp_jax": __version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "xarray": xr.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def summarize(
+    returns: np.ndarray,
+    cfg: dict[str, Any],
+    *,
+    trial_seconds: float,
+    compile_seconds: float,
+    run_seconds: float,
+    steps: int,
+) -> dict[str, Any]:
+    """Every key of DESIGN.md's ``summary.json``."""
+    returns = np.asarray(returns, float)
+    n_seeds, n_trials = returns.shape
+    mean, lo, hi = mean_ci95(returns, axis=0)
+    w = final_window(n_trials)
+    final_per_seed = returns[:, -w:].mean(axis=1)
+    _final_mean, final_lo, final_hi = mean_ci95(final_per_seed[:, None], axis=0)
+    final = float(mean[-w:].mean())
+    conv = convergence_trial(mean, final)
+    return {
+        "experiment": cfg["experiment"],
+        "env": cfg["env.name"],
+        "algorithm": cfg["algorithm"],
+        "seeds": int(n_seeds),
+        "trials": int(n_trials),
+        "trial_seconds": float(trial_seconds),
+        "returns_mean": _none_if_nan(mean),
+        "returns_min": _none_if_nan(returns.min(axis=0)),
+        "returns_max": _none_if_nan(returns.max(axis=0)),
+        "ci95_low": _none_if_nan(lo),
+        "ci95_high": _none_if_nan(hi),
+        "final_return_mean": final,
+        "final_return_ci95": _none_if_nan(np.concatenate([final_lo, final_hi])),
+        "convergence_trial": conv,
+        "convergence_interaction_seconds": None if conv is None else conv * float(trial_seconds),
+        "compile_seconds": float(compile_seconds),
+        "run_seconds": float(run_seconds),
+        "seed_steps_per_second": float(n_seeds * n_trials * steps / run_seconds),
+        "config": cfg,
+        "versions": versions(),
+    }
+
+
+def atomic_write(path: Path, write) -> None:
+    """Write through ``write(tmp_path)`` to a temporary file beside ``path``, then rename it into
+    place, so an interrupted write never leaves a half-written file under the final name."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are ordinary files
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    atomic_write(path, lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
+
+
+def write_dataset(path: Path, ds: xr.Dataset) -> None:
+    """NetCDF-3 through SciPy: readable by ``xarray.open_dataset`` with no HDF5 stack."""
+    atomic_write(path, lambda p: ds.to_netcdf(p, engine="scipy"))
+
+
+def load_summary(run_dir: Path) -> dict[str, Any]:
+    return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+def open_results(run_dir: Path) -> xr.Dataset:
+    """The saved (seed, trial) returns of a run directory."""
+    return xr.open_dataset(Path(run_dir) / "results.nc")
