@@ -136,7 +136,8 @@ def schema(env_name: str = "pendulum") -> dict[str, Setting]:
         "model.neighbours": Setting("int", 30, static=True, lo=1, hi=10_000_000, doc="K"),
         "model.scaling": Setting("float[]", [1.0, 0.1, 1.0], **NONNEGATIVE, doc="diag(W)"),
         "model.ridge": Setting("float", 1e-6, **POSITIVE),
-        "model.replace": Setting("str", "nearest", static=True, choices=REPLACEMENT_RULES),
+        "model.replace": Setting("str", "fifo", static=True, choices=REPLACEMENT_RULES),
+        "model.query_action": Setting("str", "zero", static=True, choices=("zero", "previous")),
         # Exploration, eq. (31) and Section VI-A.2.
         "explore.sigma": Setting("float", 1.0, **NONNEGATIVE, doc="std of epsilon"),
         "explore.every": Setting("int", 3, lo=1, hi=1_000_000, doc="explore once every n steps"),

@@ -30,6 +30,7 @@ from vgbp_jax.envs.base import wrap_periodic
 class VGBPState(NamedTuple):
     critic: lstd.LSTDState
     model: llr.LLRMemory
+    last_action: jax.Array  # a_k, for querying the model around the current operating point
 
 
 def greedy_action(
@@ -47,6 +48,7 @@ def make(static: dict[str, Any], env) -> Agent:
     p = math.prod(counts)
     n_mem, k_nn = static["model.memory"], static["model.neighbours"]
     rule, solver = static["model.replace"], static["critic.solver"]
+    query_action = static["model.query_action"]
     state_periodic = jnp.asarray(env.periodic())
     model_periodic = env.periodic() + (False,) * n_a  # the action is not an angle
 
@@ -60,12 +62,15 @@ def make(static: dict[str, Any], env) -> Agent:
         return VGBPState(
             critic=lstd.init(p, hp["critic"]["a0"], solver, dtype),
             model=llr.init(n_mem, d + n_a, d, dtype),
+            last_action=jnp.zeros(n_a, dtype),
         )
 
     def model_jacobian(state: VGBPState, s, hp):
-        """beta^P_a at (s, a = 0): d s_{k+1} / d a, from the LLR fit of eq. (32)."""
+        """beta^P_a = d s_{k+1} / d a from the LLR fit of eq. (32), queried at (s, a_q) with a_q = 0
+        or a_q = a_k (``model.query_action``)."""
         m = hp["model"]
-        q = jnp.concatenate([s, jnp.zeros(n_a, s.dtype)])
+        a_q = state.last_action if query_action == "previous" else jnp.zeros(n_a, s.dtype)
+        q = jnp.concatenate([s, a_q])
         beta = llr.query(state.model, q, m["scaling"], k_nn, m["ridge"], model_periodic)
         return beta[:, d : d + n_a]
 
@@ -88,7 +93,7 @@ def make(static: dict[str, Any], env) -> Agent:
         x = jnp.concatenate([tr.s, tr.a])
         y = wrap_periodic(tr.s_next - tr.s, state_periodic)
         model = llr.insert(state.model, x, y, m["scaling"], model_periodic, rule, key, tr.mask > 0)
-        return state._replace(model=model)
+        return state._replace(model=model, last_action=tr.a)
 
     def end_of_trial(state: VGBPState, traj: Transition, hp):
         """Eqs. (36)-(39) over the trial, then theta = A^-1 b (the per-trial critic update)."""

@@ -97,18 +97,57 @@ def nearest(
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 
+def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n m"]) -> Float[Array, "n m"]:
+    """Solve a x = b for a small symmetric positive definite a by an unrolled Cholesky.
+
+    n is the LLR input dimension (3 for the pendulum model), so the factorisation is a handful of
+    scalar ops that XLA fuses into the step. A LAPACK call per step costs more, and LAPACK custom
+    calls inside the step loop are what made multi-device CPU runs hang (see the README).
+    """
+    n = a.shape[0]
+    chol = [[None] * n for _ in range(n)]
+    for j in range(n):
+        diag = a[j, j] - sum(chol[j][k] ** 2 for k in range(j))
+        chol[j][j] = jnp.sqrt(jnp.maximum(diag, jnp.finfo(a.dtype).tiny))
+        for i in range(j + 1, n):
+            chol[i][j] = (a[i, j] - sum(chol[i][k] * chol[j][k] for k in range(j))) / chol[j][j]
+    z = [None] * n
+    for i in range(n):  # forward substitution, L z = b
+        z[i] = (b[i] - sum(chol[i][k] * z[k] for k in range(i))) / chol[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):  # back substitution, L^T x = z
+        x[i] = (z[i] - sum(chol[k][i] * x[k] for k in range(i + 1, n))) / chol[i][i]
+    return jnp.stack(x)
+
+
 def fit(
     dx: Float[Array, "n K"],
     y: Float[Array, "m K"],
     weight: Float[Array, " K"],
     ridge: Float[Array, ""],
 ) -> Float[Array, "m n1"]:
-    """Eq. (21) with a ridge: beta = Y W X^T (X W X^T + ridge I)^-1, with X = [dx; 1] (eq. (20))
-    and W = diag(weight) the validity of each neighbour."""
-    x = jnp.concatenate([dx, jnp.ones_like(dx[:1])], axis=0)  # (n+1) x K
-    xw = x * weight
-    gram = xw @ x.T + ridge * jnp.eye(x.shape[0], dtype=x.dtype)
-    return jnp.linalg.solve(gram, xw @ y.T).T  # gram is symmetric: beta^T = gram^-1 Xw Y^T
+    """Eq. (21), the affine least-squares fit of Y on X = [dx; 1] (eq. (20)), with a small ridge.
+
+    Solved in centred form: with the weighted neighbour means dx_bar and y_bar,
+    beta_x = Yc W Xc^T (Xc W Xc^T + ridge I)^-1 on the centred data and the intercept follows from
+    the means. For a full-rank neighbourhood this is exactly eq. (21) (an affine fit does not depend
+    on where its inputs are centred); centring makes the intercept orthogonal to the slopes, so the
+    n x n system is as well conditioned as the data allow, and a direction with no spread among the
+    neighbours (all with the same action, say) gets slope 0 from the ridge instead of an arbitrary
+    split with the intercept. The covariance is normalised by the total weight, so ``ridge`` is
+    relative to the offsets' variance and an empty neighbourhood gives beta = 0.
+
+    Returns [beta_x | y(q)], the slopes and the prediction at the query (dx = 0).
+    """
+    n = dx.shape[0]
+    total = jnp.maximum(jnp.sum(weight), 1.0)
+    dx_bar = (dx @ weight) / total
+    y_bar = (y @ weight) / total
+    xc = (dx - dx_bar[:, None]) * jnp.sqrt(weight)
+    yc = (y - y_bar[:, None]) * jnp.sqrt(weight)
+    cov = xc @ xc.T / total + ridge * jnp.eye(n, dtype=dx.dtype)
+    slopes = spd_solve(cov, xc @ yc.T / total).T  # m x n
+    return jnp.concatenate([slopes, (y_bar - slopes @ dx_bar)[:, None]], axis=1)
 
 
 def query(

@@ -1,0 +1,256 @@
+"""The ``vgbp`` command line: bad input is status 2 with one line on stderr and writes nothing."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from vgbp_jax import cli
+
+NAME = "pendulum-vgbp-lstd"
+TINY = ["--set", "model.memory=200", "--set", "model.neighbours=10"]
+
+# DESIGN.md, "summary.json keys"
+SUMMARY_KEYS = [
+    "experiment",
+    "env",
+    "algorithm",
+    "seeds",
+    "trials",
+    "trial_seconds",
+    "returns_mean",
+    "returns_min",
+    "returns_max",
+    "ci95_low",
+    "ci95_high",
+    "final_return_mean",
+    "final_return_ci95",
+    "convergence_trial",
+    "convergence_interaction_seconds",
+    "compile_seconds",
+    "run_seconds",
+    "seed_steps_per_second",
+    "config",
+    "versions",
+]
+
+
+def assert_one_error_line(err: str):
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("vgbp: error:"), err
+    assert len(lines[0]) > len("vgbp: error: ")
+
+
+BAD_ARGS = {
+    "unknown-experiment": ["run", "no-such-experiment"],
+    "experiment-typo": ["run", "pendulum-vgbp-lstdd"],
+    "missing-toml-path": ["run", "does/not/exist.toml"],
+    "unknown-key": ["run", NAME, "--set", "critic.lamda=0.5"],
+    "ill-typed": ["run", NAME, "--set", "gamma=fast"],
+    "gamma-one": ["run", NAME, "--set", "gamma=1.0"],
+    "lambda-above-one": ["run", NAME, "--set", "critic.lambda=1.5"],
+    "lambda-negative": ["run", NAME, "--set", "critic.lambda=-0.2"],
+    "k-above-n": ["run", NAME, "--set", "model.neighbours=3000"],
+    "k-above-n-small": ["run", NAME, "--set", "model.memory=20", "--set", "model.neighbours=30"],
+    "list-length": ["run", NAME, "--set", "model.scaling=[1, 0.1]"],
+    "set-without-equals": ["run", NAME, "--set", "gamma"],
+    "unknown-choice": ["run", NAME, "--set", "critic.solver=cholesky"],
+    "seeds-zero": ["run", NAME, "--seeds", "0"],
+    "seeds-negative": ["run", NAME, "--seeds", "-3"],
+    "seeds-not-int": ["run", NAME, "--seeds", "abc"],
+    "trials-zero": ["run", NAME, "--trials", "0"],
+    "seed-negative": ["run", NAME, "--seed", "-1"],
+    "unknown-option": ["run", NAME, "--bogus"],
+    "missing-experiment": ["run"],
+    "no-command": [],
+    "unknown-command": ["frobnicate"],
+}
+
+
+@pytest.mark.parametrize("args", BAD_ARGS.values(), ids=BAD_ARGS.keys())
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(args, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = [*args, "--out", str(out)] if args[:1] == ["run"] and len(args) > 1 else args
+    rc = cli.main(argv)
+    captured = capsys.readouterr()
+    assert rc == 2
+    assert_one_error_line(captured.err)
+    assert captured.out == ""
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_seeds_zero_is_status_2(tmp_path, capsys):
+    assert cli.main(["run", NAME, "--seeds", "0", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert_one_error_line(err)
+    assert "--seeds" in err
+
+
+def test_error_messages_name_the_problem(tmp_path, capsys):
+    out = str(tmp_path / "o")
+    cli.main(["run", NAME, "--set", "critic.lamda=0.5", "--out", out])
+    assert "did you mean 'critic.lambda'" in capsys.readouterr().err
+    cli.main(["run", NAME, "--set", "model.neighbours=3000", "--out", out])
+    assert "model.neighbours" in capsys.readouterr().err
+    cli.main(["run", "no-such-experiment", "--out", out])
+    assert "no-such-experiment" in capsys.readouterr().err
+
+
+def test_out_is_an_existing_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    assert cli.main(["run", NAME, "--seeds", "1", "--trials", "1", "--out", str(f)]) == 2
+    assert_one_error_line(capsys.readouterr().err)
+    assert f.read_text() == "keep me"
+
+
+def vgbp_script() -> str:
+    exe = Path(sys.executable).parent / "vgbp"
+    return str(exe) if exe.exists() else shutil.which("vgbp")
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "no-such-experiment"],
+        ["run", NAME, "--seeds", "0"],
+        ["run", NAME, "--set", "gamma=1"],
+    ],
+    ids=["unknown-experiment", "seeds-zero", "gamma-one"],
+)
+def test_console_script_bad_input(args, tmp_path):
+    assert vgbp_script(), "the vgbp console script is not installed"
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [vgbp_script(), *args, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2
+    assert_one_error_line(proc.stderr)
+    assert proc.stdout == ""
+    assert not out.exists()
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+RUN_ARGS = ["run", NAME, "--seeds", "2", "--trials", "3", *TINY, "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    rc, stdout, stderr = run_main([*RUN_ARGS, "--out", str(out)])
+    return out, rc, stdout, stderr
+
+
+def test_run_succeeds(finished_run):
+    out, rc, stdout, stderr = finished_run
+    assert rc == 0, stderr
+    assert "vgbp: error" not in stderr
+    assert str(out) in stdout
+    assert sorted(p.name for p in out.iterdir()) == [
+        "learning_curve.png",
+        "results.nc",
+        "summary.json",
+    ]
+
+
+def test_summary_json_has_every_design_key(finished_run):
+    out, rc, *_ = finished_run
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    missing = [k for k in SUMMARY_KEYS if k not in summary]
+    assert not missing
+    assert summary["experiment"] == NAME
+    assert summary["env"] == "pendulum"
+    assert summary["algorithm"] == "vgbp-lstd"
+    assert summary["seeds"] == 2 and summary["trials"] == 3
+    assert summary["trial_seconds"] == pytest.approx(3.0)
+    for key in ("returns_mean", "returns_min", "returns_max", "ci95_low", "ci95_high"):
+        assert len(summary[key]) == 3, key
+    mean, lo, hi = (np.array(summary[k]) for k in ("returns_mean", "ci95_low", "ci95_high"))
+    assert np.all(np.array(summary["returns_min"]) <= mean + 1e-9)
+    assert np.all(mean <= np.array(summary["returns_max"]) + 1e-9)
+    assert np.all(lo <= mean) and np.all(mean <= hi)
+    # the last 10% of 3 trials is the last trial
+    assert summary["final_return_mean"] == pytest.approx(mean[-1])
+    assert len(summary["final_return_ci95"]) == 2
+    conv = summary["convergence_trial"]
+    assert conv is None or (isinstance(conv, int) and 1 <= conv <= 3)
+    if conv is None:
+        assert summary["convergence_interaction_seconds"] is None
+    else:
+        assert summary["convergence_interaction_seconds"] == pytest.approx(conv * 3.0)
+    assert summary["compile_seconds"] > 0 and summary["run_seconds"] > 0
+    assert summary["seed_steps_per_second"] > 0
+    assert summary["config"]["model.memory"] == 200
+    assert summary["config"]["model.neighbours"] == 10
+    assert summary["config"]["seeds"] == 2
+    assert "jax" in summary["versions"]
+
+
+def test_results_nc_is_readable_with_seed_and_trial_dims(finished_run):
+    out, rc, *_ = finished_run
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    with xr.open_dataset(out / "results.nc") as ds:
+        r = ds["returns"]
+        assert r.dims == ("seed", "trial")
+        assert r.shape == (2, 3)
+        np.testing.assert_array_equal(ds["seed"].values, [0, 1])
+        values = r.values
+    assert np.all(np.isfinite(values))
+    assert np.all(values[:, 0] < -3000)
+    np.testing.assert_allclose(values.mean(axis=0), summary["returns_mean"], rtol=1e-9)
+    np.testing.assert_allclose(values.min(axis=0), summary["returns_min"], rtol=1e-9)
+
+
+def test_learning_curve_png(finished_run):
+    out, rc, *_ = finished_run
+    assert rc == 0
+    data = (out / "learning_curve.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(data) > 1000
+
+
+def test_rerun_needs_force(finished_run):
+    out, rc, *_ = finished_run
+    assert rc == 0
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()}
+    rc, _, stderr = run_main([*RUN_ARGS, "--out", str(out)])
+    assert rc == 2
+    assert_one_error_line(stderr)
+    assert "--force" in stderr
+    after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()}
+    assert after == before
+    # a bad --set with the existing directory changes nothing either
+    rc, _, stderr = run_main([*RUN_ARGS, "--set", "gamma=2", "--out", str(out), "--force"])
+    assert rc == 2
+    assert_one_error_line(stderr)
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()} == before
+    # with --force it runs again, and gives the same returns
+    rc, _, stderr = run_main([*RUN_ARGS, "--out", str(out), "--force"])
+    assert rc == 0, stderr
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)
+    old = json.loads(before["summary.json"][0])
+    new = json.loads((out / "summary.json").read_text())
+    assert new["returns_mean"] == old["returns_mean"]

@@ -1,0 +1,99 @@
+"""The batched experiment loop: seeds as a vmap axis, reproducibility, and a short learning run."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from vgbp_jax import config, experiment
+
+TINY = {
+    "trials": 3,
+    "seeds": 3,
+    "model.memory": 200,
+    "model.neighbours": 10,
+    "critic.rbf.counts": [6, 6],
+}
+
+
+def run(**overrides):
+    return experiment.run(config.load("pendulum-vgbp-lstd", {**TINY, **overrides}))
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return run()
+
+
+def test_returns_shape_finite_and_first_trial_poor(batch):
+    assert batch.returns.shape == (3, 3)
+    np.testing.assert_array_equal(batch.seeds, [0, 1, 2])
+    assert np.all(np.isfinite(batch.returns))
+    # the first trial knows nothing: far from a swing-up (optimum about -749, no action -4935)
+    assert np.all(batch.returns[:, 0] < -3000)
+    # the seeds explore differently
+    assert len(np.unique(batch.returns[:, 0])) == 3
+    assert batch.compile_seconds > 0 and batch.run_seconds > 0
+    assert batch.seed_steps_per_second > 0
+
+
+def test_same_config_twice_gives_identical_returns(batch):
+    again = run()
+    np.testing.assert_array_equal(again.returns, batch.returns)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_seed_alone_equals_seed_in_batch(batch, seed):
+    """float32. The first trial is the same to rounding (same keys, same actions: the critic is
+    still 0). Later trials differ by rounding only, but visibly: XLA's batched linear algebra
+    rounds differently for a batch of 1 and of 3 (about 1e-6 in theta after trial 1), and the
+    closed loop amplifies it by about x100 per trial (measured: ~1e-5 to 2e-4 at trial 2, ~3e-3
+    at trial 3). So trial 2 is compared loosely (another seed's return differs by ~10%), and the
+    float64 test below checks a longer run tightly."""
+    alone = run(seeds=1, seed=seed)
+    np.testing.assert_array_equal(alone.seeds, [seed])
+    assert alone.returns[0, 0] == pytest.approx(batch.returns[seed, 0], rel=1e-6)
+    assert alone.returns[0, 1] == pytest.approx(batch.returns[seed, 1], rel=1e-2)
+    assert np.all(np.isfinite(alone.returns))
+
+
+def test_seed_alone_equals_seed_in_batch_x64():
+    with jax.enable_x64(True):
+        overrides = dict(trials=4)
+        batch = run(**overrides)
+        assert batch.returns.dtype == np.float64
+        for seed in (0, 2):
+            alone = run(seeds=1, seed=seed, **overrides)
+            np.testing.assert_allclose(alone.returns[0], batch.returns[seed], rtol=1e-6)
+        # a batch that starts at seed 1 holds the same runs for seeds 1 and 2
+        shifted = run(seeds=2, seed=1, **overrides)
+        np.testing.assert_allclose(shifted.returns, batch.returns[1:], rtol=1e-6)
+
+
+def test_progress_callback_fires_once_per_trial():
+    calls, compiled = [], []
+    cfg = config.load("pendulum-vgbp-lstd", {**TINY, "trials": 3, "seeds": 2})
+    res = experiment.run(
+        cfg, on_trial=lambda i: calls.append(int(i)), on_compiled=lambda: compiled.append(1)
+    )
+    jax.effects_barrier()
+    assert sorted(calls) == [0, 1, 2]
+    assert compiled == [1]
+    assert res.returns.shape == (2, 3)
+
+
+def test_vgbp_lstd_learns_a_swing_up():
+    """The paper's settings (Tables I and II, 20 x 20 RBFs, N = 2500, K = 30), 3 seeds x 30 trials:
+    VGBP-LSTD should learn most of the swing-up within 30 trials (the paper: < 20 trials)."""
+    res = experiment.run(config.load("pendulum-vgbp-lstd", {"seeds": 3, "trials": 30}))
+    r = res.returns
+    assert r.shape == (3, 30)
+    assert np.all(np.isfinite(r))
+    mean = r.mean(axis=0)
+    assert mean[0] < -3000
+    assert mean[-5:].mean() > mean[0] + 1000
+    assert mean[-5:].mean() > -2500
+    # never better than the optimum of the task (about -749, REFERENCE.md): that would be a bug in
+    # the simulator or in the bookkeeping of the returns
+    assert r.max() < -740
