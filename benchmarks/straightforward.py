@@ -3,8 +3,9 @@
 VGBP-LSTD on the pendulum written the direct way: ``jit(vmap(run))`` over seeds, where ``run`` scans
 trials and steps, the RBF features are evaluated over all 400 centres (eqs. (24)-(25)), A and b get
 a rank-one update every step (eqs. (36)-(38)), theta = solve(A, b) after every trial (eq. (39)), and
-the LLR model takes ``lax.top_k`` over the whole memory. Same settings, same environment, same LLR
-fit as the engine; only the loop structure and the kernels' formulation differ.
+the LLR model keeps its samples as rows, wraps angle differences with ``jnp.mod`` and takes
+``lax.top_k`` over the whole memory before an affine least-squares fit. Same settings and the same
+environment as the engine; only the formulation of the loop and the kernels differs.
 
     python benchmarks/straightforward.py [--seeds 20] [--trials 200]
 
@@ -21,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vgbp_jax.approx import llr
 from vgbp_jax.envs import pendulum
 
 
@@ -50,7 +50,21 @@ def main() -> None:
     def value(theta, s):
         return theta @ phi(s)
 
-    per = (True, False, False)
+    def wrap(x):
+        return jnp.mod(x + math.pi, 2 * math.pi) - math.pi
+
+    def llr_insert(mem, x, y):
+        xs, ys, valid, count = mem
+        slot = count % n_mem
+        return xs.at[slot].set(x), ys.at[slot].set(y), valid.at[slot].set(True), count + 1
+
+    def llr_query(mem, q):
+        xs, ys, valid, _ = mem
+        dx = (xs - q).at[:, 0].set(wrap(xs[:, 0] - q[0]))
+        d2 = jnp.where(valid, jnp.sum((dx * w) ** 2, -1), jnp.inf)
+        _, idx = jax.lax.top_k(-d2, k_nn)
+        x = jnp.concatenate([dx[idx], jnp.ones((k_nn, 1))], -1) * valid[idx][:, None]
+        return jnp.linalg.solve(x.T @ x + 1e-6 * jnp.eye(4), x.T @ ys[idx]).T  # eq. (21)
 
     def run(key):
         def trial(carry, key):
@@ -64,10 +78,9 @@ def main() -> None:
                 e = lam * gamma * e + phi(s)
                 a_mat = a_mat + jnp.outer(e, phi(s) - gamma * phi(s2))
                 b = b + e * r
-                y = s2 - s
-                y = y.at[0].set(jnp.mod(y[0] + math.pi, 2 * math.pi) - math.pi)
-                mem = llr.insert(mem, jnp.concatenate([s, a]), y, w, per, "fifo", key)
-                beta = llr.query(mem, jnp.concatenate([s2, jnp.zeros(1)]), w, k_nn, 1e-6, per)
+                y = (s2 - s).at[0].set(wrap(s2[0] - s[0]))
+                mem = llr_insert(mem, jnp.concatenate([s, a]), y)
+                beta = llr_query(mem, jnp.concatenate([s2, jnp.zeros(1)]))
                 g = jax.grad(value, argnums=1)(theta, s2)
                 a2 = jnp.clip(0.5 * gamma * (g @ beta[:, 2:3]), -3, 3)
                 eps = jnp.where((k + 1) % 3 == 0, sigma * jax.random.normal(key, (1,)), 0.0)
@@ -82,7 +95,8 @@ def main() -> None:
             theta = jnp.linalg.solve(a_mat, b)
             return (a_mat, b, theta, mem), r.sum()
 
-        carry = (a0 * jnp.eye(400), jnp.zeros(400), jnp.zeros(400), llr.init(n_mem, 3, 2))
+        mem = (jnp.zeros((n_mem, 3)), jnp.zeros((n_mem, 2)), jnp.zeros(n_mem, bool), 0)
+        carry = (a0 * jnp.eye(400), jnp.zeros(400), jnp.zeros(400), mem)
         _, returns = jax.lax.scan(trial, carry, jax.random.split(key, args.trials))
         return returns
 

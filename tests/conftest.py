@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
+# Two host devices for the multi-device tests; set before JAX's backend starts. Programs that do
+# not ask for several devices run on the first one, as without the flag.
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+
 import jax
 import numpy as np
 import pytest

@@ -97,3 +97,26 @@ def test_vgbp_lstd_learns_a_swing_up():
     # never better than the optimum of the task (about -749, REFERENCE.md): that would be a bug in
     # the simulator or in the bookkeeping of the returns
     assert r.max() < -740
+
+
+def test_two_devices_run_the_same_seeds_as_one(batch):
+    """The run axis split over two host devices (3 seeds: padded to 4, the pad dropped). Each
+    device's batch is smaller, so rounding differs as for a seed alone (see above): trial 1 is
+    equal to rounding, trial 2 close."""
+    assert experiment.available_devices() >= 2
+    two = run(devices=2)
+    assert two.returns.shape == batch.returns.shape
+    np.testing.assert_array_equal(two.seeds, batch.seeds)
+    np.testing.assert_allclose(two.returns[:, 0], batch.returns[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(two.returns[:, 1], batch.returns[:, 1], rtol=1e-2)
+    assert jax.tree.leaves(two.final_state)[0].shape[0] == 3
+
+
+def test_more_devices_than_available_is_a_config_error():
+    with pytest.raises(config.ConfigError, match="devices"):
+        run(devices=64)
+
+
+def test_the_lu_solver_refuses_several_devices():
+    with pytest.raises(config.ConfigError, match="several devices"):
+        config.load("pendulum-vgbp-lstd", {"devices": 2, "critic.solver": "solve"})

@@ -314,7 +314,9 @@ W2 = as32([1.0, 0.1])
 
 
 def insert(mem, x, y, rule, key=0, enabled=True, w=W2):
-    return llr.insert(mem, as32(x), as32(y), w, P2, rule, jax.random.PRNGKey(key), enabled)
+    """Insert with the uniform draw for the random rule made from an integer seed."""
+    u = jax.random.uniform(jax.random.PRNGKey(key))
+    return llr.insert(mem, as32(x), as32(y), w, P2, rule, u, enabled)
 
 
 def filled(rule, n_slots=4):
@@ -397,6 +399,12 @@ def test_random_replaces_some_slot():
     assert seen == {0, 1, 2, 3}  # uniformly drawn: 40 draws hit every one of 4 slots
 
 
+def test_random_slot_follows_the_uniform_draw():
+    mem, _ = filled("random")
+    for u, slot in [(0.0, 0), (0.24, 0), (0.26, 1), (0.74, 2), (0.999999, 3)]:
+        assert int(llr.insert_slot(mem, as32([0.0, 0.0]), W2, P2, "random", jnp.float32(u))) == slot
+
+
 @pytest.mark.parametrize("rule", llr.REPLACEMENT_RULES)
 @pytest.mark.parametrize("full", [False, True])
 def test_insert_disabled_leaves_memory_unchanged(rule, full):
@@ -411,9 +419,7 @@ def test_insert_disabled_leaves_memory_unchanged(rule, full):
 
 
 def test_insert_jits_with_traced_enabled():
-    fn = jax.jit(
-        lambda mem, x, y, e: llr.insert(mem, x, y, W2, P2, "fifo", jax.random.PRNGKey(0), e)
-    )
+    fn = jax.jit(lambda mem, x, y, e: llr.insert(mem, x, y, W2, P2, "fifo", 0.5, e))
     mem = llr.init(3, 2, 1)
     mem = fn(mem, as32([0.0, 1.0]), as32([2.0]), jnp.asarray(True))
     mem = fn(mem, as32([5.0, 5.0]), as32([5.0]), jnp.asarray(False))

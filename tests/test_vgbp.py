@@ -118,11 +118,16 @@ def test_greedy_action_two_dimensional():
 # --- exploration, eq. (31) -----------------------------------------------------------------------
 
 
+def _z(key, n=1):
+    """The standard normal draw that explore() scales by sigma."""
+    return jax.random.normal(jax.random.PRNGKey(key), (n,), jnp.float32)
+
+
 def _explore(a, key, k, sigma=1.0, every=3, a_max=3.0):
     return np.asarray(
         explore(
             jnp.asarray(a, jnp.float32),
-            jax.random.PRNGKey(key),
+            _z(key, len(np.atleast_1d(a))),
             jnp.int32(k),
             jnp.float32(sigma),
             jnp.int32(every),
@@ -150,12 +155,13 @@ def test_explore_every_n(every):
 
 def test_explore_noise_statistics_and_scale():
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
-    fn = jax.vmap(lambda key: explore(jnp.zeros(1), key, jnp.int32(0), 1.0, 3, 100.0))
-    eps = np.asarray(fn(keys))[:, 0]
+    z = jax.vmap(lambda key: jax.random.normal(key, (1,)))(keys)
+    fn = jax.vmap(lambda z: explore(jnp.zeros(1), z, jnp.int32(0), 1.0, 3, 100.0))
+    eps = np.asarray(fn(z))[:, 0]
     assert abs(eps.mean()) < 0.06
     assert eps.std() == pytest.approx(1.0, rel=0.05)
-    fn2 = jax.vmap(lambda key: explore(jnp.zeros(1), key, jnp.int32(0), 2.5, 3, 100.0))
-    np.testing.assert_allclose(np.asarray(fn2(keys))[:, 0], 2.5 * eps, rtol=1e-5, atol=1e-6)
+    fn2 = jax.vmap(lambda z: explore(jnp.zeros(1), z, jnp.int32(0), 2.5, 3, 100.0))
+    np.testing.assert_allclose(np.asarray(fn2(z))[:, 0], 2.5 * eps, rtol=1e-5, atol=1e-6)
 
 
 def test_explore_clips_to_the_action_bounds():
@@ -165,9 +171,8 @@ def test_explore_clips_to_the_action_bounds():
         out = _explore([2.9], k, k, sigma=5.0)[0]
         assert -3.0 <= out <= 3.0
     keys = jax.random.split(jax.random.PRNGKey(1), 500)
-    out = np.asarray(
-        jax.vmap(lambda key: explore(jnp.full(1, 2.5), key, jnp.int32(0), 3.0, 3, 3.0))(keys)
-    )
+    z = jax.vmap(lambda key: jax.random.normal(key, (1,)))(keys)
+    out = np.asarray(jax.vmap(lambda z: explore(jnp.full(1, 2.5), z, jnp.int32(0), 3.0, 3, 3.0))(z))
     assert out.max() == 3.0 and out.min() >= -3.0
     assert np.mean(out == 3.0) > 0.3  # 2.5 + N(0, 9) > 3 in about 43% of draws
 
@@ -232,7 +237,7 @@ def test_agent_observe_stores_wrapped_state_difference():
         terminal=jnp.float32(0.0),
         mask=jnp.float32(1.0),
     )
-    state = agent.observe(state, tr, jax.random.PRNGKey(1), hp)
+    state = agent.observe(state, tr, agent.draw(jax.random.PRNGKey(1), hp), hp)
     m = state.model
     assert int(m.count) == 1
     x0 = np.asarray(m.x)[:, 0]
@@ -240,7 +245,9 @@ def test_agent_observe_stores_wrapped_state_difference():
     np.testing.assert_allclose(x0, [PI - 0.01, 2.0, 1.5], rtol=1e-6)
     np.testing.assert_allclose(y0, [0.03, 0.5], atol=1e-5)  # not -2 pi + 0.03
     # a masked step (after the end of a trial) stores nothing
-    state2 = agent.observe(state, tr._replace(mask=jnp.float32(0.0)), jax.random.PRNGKey(2), hp)
+    state2 = agent.observe(
+        state, tr._replace(mask=jnp.float32(0.0)), agent.draw(jax.random.PRNGKey(2), hp), hp
+    )
     assert int(state2.model.count) == 1
 
 
@@ -268,9 +275,13 @@ def test_agent_greedy_uses_the_model_action_jacobian(x64):
         assert abs(want) > 1e-3
         # act() explores only on steps k % 3 == 0
         for k in (1, 2, 4):
-            a = np.asarray(agent.act(state, jnp.asarray(s), jax.random.PRNGKey(k), k, hp))
+            a = np.asarray(
+                agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(k), hp), k, hp)
+            )
             np.testing.assert_allclose(a, got, rtol=1e-12)
-        a = np.asarray(agent.act(state, jnp.asarray(s), jax.random.PRNGKey(0), 3, hp))
+        a = np.asarray(
+            agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(0), hp), 3, hp)
+        )
         assert abs(a[0] - got[0]) > 1e-6 or abs(got[0]) == 3.0
 
 
@@ -328,7 +339,7 @@ def test_agent_queries_the_model_at_the_configured_action(query_action, x64):
         terminal=jnp.asarray(0.0),
         mask=jnp.asarray(1.0),
     )
-    state = agent.observe(state, tr, jax.random.PRNGKey(1), hp)  # a_k = 2
+    state = agent.observe(state, tr, agent.draw(jax.random.PRNGKey(1), hp), hp)  # a_k = 2
     model = llr.LLRMemory(
         jnp.asarray(x.T), jnp.asarray(y.T), jnp.ones(len(x), bool), jnp.int32(len(x))
     )

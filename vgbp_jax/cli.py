@@ -9,10 +9,9 @@ Bad input exits with status 2 and one line on stderr, before anything is compile
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
-
-from vgbp_jax import config
 
 PROG = "vgbp"
 
@@ -63,15 +62,29 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a setting by its dotted key, e.g. --set critic.lambda=0.5 (repeatable)",
     )
+    run.add_argument(
+        "--devices",
+        type=_nonnegative_int,
+        default=0,
+        metavar="D",
+        help="devices that share the seeds; on a CPU, D host devices (default 0: one per core)",
+    )
     run.add_argument("--x64", action="store_true", help="compute in float64")
+    run.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (also: VGBP_NO_CACHE=1)",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--force", action="store_true", help="overwrite results already in --out")
     return parser
 
 
 def _run_config(args) -> dict:
+    from vgbp_jax import config
+
     overrides = dict(config.parse_override(o) for o in args.overrides)
-    for key in ("seeds", "seed", "trials"):
+    for key in ("seeds", "seed", "trials", "devices"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     return config.load(args.experiment, overrides)
@@ -85,7 +98,12 @@ def _check_out(out: Path, force: bool) -> None:
 
 
 def cmd_run(args) -> int:
-    cfg = _run_config(args)
+    from vgbp_jax import config
+
+    try:
+        cfg = _run_config(args)
+    except config.ConfigError as exc:
+        raise UsageError(str(exc)) from None
     out = args.out or Path("runs") / cfg["experiment"]
     _check_out(out, args.force)
 
@@ -93,6 +111,8 @@ def cmd_run(args) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    if not (args.no_cache or os.environ.get("VGBP_NO_CACHE")):
+        enable_compilation_cache()
 
     import numpy as np
     from tqdm import tqdm
@@ -119,7 +139,10 @@ def cmd_run(args) -> int:
     try:
         res = experiment.run(
             cfg,
-            on_trial=None if args.no_progress else (lambda i: bar.update(1)),
+            # max(): with several devices every device reports each trial
+            on_trial=None
+            if args.no_progress
+            else (lambda i: bar.update(max(0, int(i) + 1 - bar.n))),
             on_compiled=None if args.no_progress else start_bar,
         )
     finally:
@@ -164,11 +187,46 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cache_dir() -> Path:
+    """Where compiled programs are kept between runs: $VGBP_CACHE_DIR, else the user cache."""
+    if os.environ.get("VGBP_CACHE_DIR"):
+        return Path(os.environ["VGBP_CACHE_DIR"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "vgbp-jax" / "xla"
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, so a second run of the same program skips compiling."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def host_devices(requested: int) -> None:
+    """Make ``requested`` host devices (0: one per core) for XLA:CPU, before JAX's backend starts.
+
+    XLA:CPU runs the many small ops of a step on one thread per device; with one host device per
+    core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Leaves an explicit
+    setting in XLA_FLAGS alone, and does nothing once a backend is running (the flag is read then).
+    """
+    count = requested or os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if count > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return {"run": cmd_run}[args.command](args)
-    except (UsageError, config.ConfigError) as exc:
+        host_devices(args.devices)
+        from vgbp_jax import config
+
+        try:
+            return {"run": cmd_run}[args.command](args)
+        except config.ConfigError as exc:
+            raise UsageError(str(exc)) from None
+    except UsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

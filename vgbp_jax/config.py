@@ -122,6 +122,9 @@ def schema(env_name: str = "pendulum") -> dict[str, Setting]:
         "seeds": Setting("int", 20, static=True, lo=1, hi=1_000_000, doc="number of seeds"),
         "seed": Setting("int", 0, static=True, lo=0, hi=2**31 - 1, doc="first seed index"),
         "trials": Setting("int", 200, static=True, lo=1, hi=1_000_000),
+        "devices": Setting(
+            "int", 1, static=True, lo=0, hi=4096, doc="devices sharing the seeds (0: all)"
+        ),
         "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
         "env.name": Setting("str", "pendulum", static=True, choices=tuple(ENVS)),
         # Critic: LSTD(lambda) over a normalised RBF grid, eqs. (23)-(25), (36)-(39).
@@ -245,6 +248,11 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
             f"model.neighbours: K = {cfg['model.neighbours']} exceeds the memory size "
             f"N = {cfg['model.memory']}"
         )
+    if cfg["devices"] > 1 and cfg["critic.solver"] == "solve":
+        # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
+        # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
+        # 20 x 20 systems run fine.
+        raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
     p = math.prod(cfg["critic.rbf.counts"])
     if p > 20_000:
         raise ConfigError(f"critic.rbf.counts: {p} basis functions is more than 20000")
@@ -266,7 +274,7 @@ def load(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
 def static_part(cfg: dict[str, Any]) -> tuple:
     """The hashable settings that select a compiled program."""
     sch = schema(cfg["env.name"])
-    skip = ("experiment", "seeds", "seed")  # names and seed indices never change the program
+    skip = ("experiment", "seeds", "seed", "devices")  # these never change the per-run program
     return tuple(
         (k, tuple(v) if isinstance(v, list) else v)
         for k, v in sorted(cfg.items())

@@ -41,25 +41,29 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
 
     def trial(agent_state, key, hp):
         env_p = hp["env"]
-        k_reset, k_first, k_steps = jax.random.split(key, 3)
+        k_reset, k_draw, k_env = jax.random.split(key, 3)
+        # All of the trial's random numbers up front (see agents/base.py): draw t is used by the
+        # action of step t and by the update after step t - 1.
+        noise = jax.vmap(agent.draw, in_axes=(0, None))(jax.random.split(k_draw, steps + 1), hp)
+        first = jax.tree.map(lambda x: x[0], noise)
+        later = jax.tree.map(lambda x: x[1:], noise)
         obs, env_state = env.reset(k_reset, env_p)
-        action = agent.act(agent_state, obs, k_first, jnp.int32(0), hp)
+        action = agent.act(agent_state, obs, first, jnp.int32(0), hp)
         alive = jnp.ones((), obs.dtype)  # 0 once the trial has reached a terminal state
 
         def step(carry, xs):
             agent_state, env_state, obs, action, alive = carry
-            k, key = xs
-            k_env, k_obs, k_act = jax.random.split(key, 3)
-            obs_next, env_state, r, _done, info = env.step(k_env, env_state, action, env_p)
+            k, k_step, noise = xs
+            obs_next, env_state, r, _, info = env.step(k_step, env_state, action, env_p)
             terminal = info.get("terminal", jnp.zeros((), bool)).astype(obs.dtype)
             applied = jnp.clip(action, -env_p.a_max, env_p.a_max)
             tr = Transition(obs, applied, r * alive, obs_next, terminal, alive)
-            agent_state = agent.observe(agent_state, tr, k_obs, hp)
-            action = agent.act(agent_state, obs_next, k_act, k + 1, hp)
+            agent_state = agent.observe(agent_state, tr, noise, hp)
+            action = agent.act(agent_state, obs_next, noise, k + 1, hp)
             alive = alive * (1.0 - terminal)
             return (agent_state, env_state, obs_next, action, alive), tr
 
-        xs = (jnp.arange(steps, dtype=jnp.int32), jax.random.split(k_steps, steps))
+        xs = (jnp.arange(steps, dtype=jnp.int32), jax.random.split(k_env, steps), later)
         carry = (agent_state, env_state, obs, action, alive)
         (agent_state, *_), traj = jax.lax.scan(step, carry, xs)
         agent_state = agent.end_of_trial(agent_state, traj, hp)
@@ -76,6 +80,11 @@ class Program:
     env: Any
     agent: Agent
     fn: Callable  # jitted (keys[R], hp[R, ...]) -> (returns[R, trials], final agent states)
+    sharding: Any = None  # how the run axis of the inputs is laid out over devices, if several
+
+    def place(self, tree):
+        """Put inputs where the program expects them (split over the devices, if several)."""
+        return tree if self.sharding is None else jax.device_put(tree, self.sharding)
 
     @property
     def trials(self) -> int:
@@ -86,9 +95,16 @@ class Program:
         return self.static["env.steps"]
 
 
-def build(static: dict[str, Any], on_trial: Callable[[Any], None] | None = None) -> Program:
+def build(
+    static: dict[str, Any], on_trial: Callable[[Any], None] | None = None, devices: int = 1
+) -> Program:
     """Build the jitted program for ``static`` settings. ``on_trial(i)`` is called on the host after
-    each trial (for progress); ``None`` compiles the program without any callback."""
+    each trial (for progress); ``None`` compiles the program without any callback.
+
+    With ``devices`` > 1 the run axis is split over that many devices with ``shard_map``: every
+    device runs the same program on its share of the runs, and no collective is needed since runs
+    are independent. The number of runs must then be a multiple of ``devices`` (``run`` pads).
+    """
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
     trials, steps = static["trials"], static["env.steps"]
@@ -109,7 +125,30 @@ def build(static: dict[str, Any], on_trial: Callable[[Any], None] | None = None)
         state, returns = jax.lax.scan(body, state, (jnp.arange(trials), trial_keys))
         return returns.T, state
 
-    return Program(static, env, agent, jax.jit(program))
+    sharding = None
+    if devices > 1:
+        mesh = jax.make_mesh((devices,), ("run",), devices=jax.devices()[:devices])
+        spec = jax.sharding.PartitionSpec("run")
+        program = jax.shard_map(program, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        sharding = jax.sharding.NamedSharding(mesh, spec)
+    return Program(static, env, agent, jax.jit(program), sharding)
+
+
+def available_devices() -> int:
+    return len(jax.devices())
+
+
+def resolve_devices(cfg: dict[str, Any]) -> int:
+    """The number of devices a run uses: ``devices``, or for 0 (auto) every available device, but
+    no more than there are seeds. On a CPU-only machine the CLI makes one host device per core."""
+    if cfg["devices"] == 0 and cfg["critic.solver"] == "solve":
+        return 1  # see config._check_consistency: this solver must not run on several devices
+    want = cfg["devices"] or available_devices()
+    if want > available_devices():
+        raise config.ConfigError(
+            f"devices: {want} requested but only {available_devices()} available"
+        )
+    return max(1, min(want, cfg["seeds"]))
 
 
 def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
@@ -140,20 +179,27 @@ def run(
 ) -> RunResult:
     """Run every seed of a validated configuration as one compiled program.
 
-    ``on_trial(i)`` is called on the host after every trial of the batch, ``on_compiled()`` once
-    compilation is done and the run starts.
+    ``on_trial(i)`` is called on the host after every trial of the batch (once per device when the
+    runs are sharded), ``on_compiled()`` once compilation is done and the run starts.
+    ``cfg["devices"]`` devices share the seeds (0: as many as are available and useful).
     """
     static = dict(config.static_part(cfg))
     static = {k: list(v) if isinstance(v, tuple) else v for k, v in static.items()}
-    prog = build(static, on_trial)
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
-    keys, hp = run_keys(seeds), batch_hp(cfg, len(seeds))
+    devices = resolve_devices(cfg)
+    prog = build(static, on_trial, devices)
+    # Pad the run axis to a multiple of the device count with copies of the last seed; their
+    # results are dropped. Each run depends on its own key only, so padding changes nothing else.
+    padded = np.concatenate([seeds, np.full((-len(seeds)) % devices, seeds[-1])])
+    keys, hp = prog.place((run_keys(padded), batch_hp(cfg, len(padded))))
     t0 = time.perf_counter()
     compiled = prog.fn.lower(keys, hp).compile()
     if on_compiled is not None:
         on_compiled()
     t1 = time.perf_counter()
     returns, state = compiled(keys, hp)
-    returns = np.asarray(jax.block_until_ready(returns))
+    returns = np.asarray(jax.block_until_ready(returns))[: len(seeds)]
     t2 = time.perf_counter()
+    if len(padded) > len(seeds):  # drop the padding runs (on the host: they span devices)
+        state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
     return RunResult(returns, seeds, state, t1 - t0, t2 - t1, prog)

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import xarray as xr
-from scipy import stats
+from scipy import special
 
 SUMMARY_KEYS = (
     "experiment",
@@ -49,7 +49,7 @@ def mean_ci95(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray, np.
     if n < 2:
         nan = np.full_like(mean, np.nan)
         return mean, nan, nan
-    half = stats.t.ppf(0.975, n - 1) * x.std(axis, ddof=1) / math.sqrt(n)
+    half = special.stdtrit(n - 1, 0.975) * x.std(axis, ddof=1) / math.sqrt(n)  # Student-t quantile
     return mean, mean - half, mean + half
 
 

@@ -4,9 +4,14 @@ An agent is four pure functions over its own state pytree; the loop in ``experim
 trials and steps, so no agent re-implements them.
 
 - ``init(key, hp) -> state``
-- ``act(state, obs, key, k, hp) -> action``: the action for step k of the trial, in observation obs
-- ``observe(state, transition, key, hp) -> state``: per-step learning (for example a model sample)
+- ``draw(key, hp) -> noise``: the random numbers one step needs (exploration noise, ...)
+- ``act(state, obs, noise, k, hp) -> action``: the action for step k of the trial in observation obs
+- ``observe(state, transition, noise, hp) -> state``: per-step learning (for example a model sample)
 - ``end_of_trial(state, trajectory, hp) -> state``: per-trial learning from the stacked transitions
+
+The loop calls ``draw`` for all steps of a trial at once, before the step scan: random-number
+generation is then a few large ops per trial instead of a chain of small ones in every step (on
+XLA:CPU that chain cost about a quarter of the step, measured).
 
 ``hp`` holds the traced hyperparameters (a nested dict of arrays) and ``hp["env"]`` the
 environment's parameters, since model-learning agents know the reward function (Section V).
@@ -35,17 +40,17 @@ class Transition(NamedTuple):
 class Agent(NamedTuple):
     name: str
     init: Callable[[jax.Array, Any], Any]
-    act: Callable[[Any, jax.Array, jax.Array, jax.Array, Any], jax.Array]
-    observe: Callable[[Any, Transition, jax.Array, Any], Any]
+    draw: Callable[[jax.Array, Any], Any]
+    act: Callable[[Any, jax.Array, Any, jax.Array, Any], jax.Array]
+    observe: Callable[[Any, Transition, Any, Any], Any]
     end_of_trial: Callable[[Any, Transition, Any], Any]
     greedy: Callable[[Any, jax.Array, Any], jax.Array]  # the policy without exploration
 
 
 def explore(
-    a: jax.Array, key: jax.Array, k: jax.Array, sigma: jax.Array, every: jax.Array, a_max: jax.Array
+    a: jax.Array, z: jax.Array, k: jax.Array, sigma: jax.Array, every: jax.Array, a_max: jax.Array
 ) -> jax.Array:
-    """Eq. (31), a <- sat(a + epsilon), with epsilon ~ N(0, sigma^2) on every ``every``-th step of a
-    trial (k = 0, every, 2 every, ...) and 0 on the others (Section VI-A.2)."""
-    eps = sigma * jax.random.normal(key, a.shape, a.dtype)
-    eps = jax.numpy.where(k % every == 0, eps, 0.0)
+    """Eq. (31), a <- sat(a + epsilon), with epsilon = sigma z, z ~ N(0, I), on every ``every``-th
+    step of a trial (k = 0, every, 2 every, ...) and 0 on the others (Section VI-A.2)."""
+    eps = jax.numpy.where(k % every == 0, sigma * z, 0.0)
     return jax.numpy.clip(a + eps, -a_max, a_max)

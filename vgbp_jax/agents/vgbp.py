@@ -79,12 +79,18 @@ def make(static: dict[str, Any], env) -> Agent:
         env_p = hp["env"]
         return greedy_action(dv_ds, model_jacobian(state, s, hp), hp["gamma"], env_p.p, env_p.a_max)
 
-    def act(state: VGBPState, s, key, k, hp):
+    def draw(key, hp):
+        """One step's random numbers: z ~ N(0, I) for exploration, u ~ U[0, 1) for the memory."""
+        k_z, k_u = jax.random.split(key)
+        dtype = hp["gamma"].dtype
+        return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}
+
+    def act(state: VGBPState, s, noise, k, hp):
         a = greedy(state, s, hp)
         x = hp["explore"]
-        return explore(a, key, k, x["sigma"], x["every"], hp["env"].a_max)  # eq. (31)
+        return explore(a, noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # eq. (31)
 
-    def observe(state: VGBPState, tr: Transition, key, hp):
+    def observe(state: VGBPState, tr: Transition, noise, hp):
         """Algorithm 1 line 10: insert (s_k, a_k | s_{k+1} - s_k) into M^P.
 
         The model predicts the state *difference*, wrapped, so a transition across +-pi is a small
@@ -92,7 +98,9 @@ def make(static: dict[str, Any], env) -> Agent:
         m = hp["model"]
         x = jnp.concatenate([tr.s, tr.a])
         y = wrap_periodic(tr.s_next - tr.s, state_periodic)
-        model = llr.insert(state.model, x, y, m["scaling"], model_periodic, rule, key, tr.mask > 0)
+        model = llr.insert(
+            state.model, x, y, m["scaling"], model_periodic, rule, noise["u"], tr.mask > 0
+        )
         return state._replace(model=model, last_action=tr.a)
 
     def end_of_trial(state: VGBPState, traj: Transition, hp):
@@ -110,4 +118,4 @@ def make(static: dict[str, Any], env) -> Agent:
         )
         return state._replace(critic=lstd.update(state.critic, e, dmat, eb, solver))
 
-    return Agent("vgbp-lstd", init, act, observe, end_of_trial, greedy)
+    return Agent("vgbp-lstd", init, draw, act, observe, end_of_trial, greedy)

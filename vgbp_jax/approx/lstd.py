@@ -80,10 +80,22 @@ def update(state: LSTDState, e, d, eb, solver: str) -> LSTDState:
     if solver == "solve":
         a = state.matrix + e.T @ d  # eq. (37), summed over the trial
         return LSTDState(a, b, jnp.linalg.solve(a, b))  # eq. (39)
-    # Woodbury: (A + U V^T)^-1 = C - C U (I + V^T C U)^-1 V^T C with C = A^-1, U = E^T, V = D^T.
+    # Woodbury: (A + U V^T)^-1 = C - C U (I + V^T C U)^-1 V^T C with C = A^-1, U = E^T, V = D^T,
+    # applied to the trial's rows in chunks: each chunk is an exact rank-c update, and a c x c
+    # capacitance system costs c^3 where one of the whole trial would cost T^3 (XLA:CPU's
+    # triangular solves dominated the update at T = 100; measured).
     c = state.matrix
-    cu = c @ e.T  # p x T
-    vc = d @ c  # T x p
-    cap = jnp.eye(e.shape[0], dtype=c.dtype) + d @ cu
-    c = c - cu @ jnp.linalg.solve(cap, vc)
+    for lo in range(0, e.shape[0], WOODBURY_CHUNK):
+        c = woodbury(c, e[lo : lo + WOODBURY_CHUNK].T, d[lo : lo + WOODBURY_CHUNK].T)
     return LSTDState(c, b, c @ b)
+
+
+WOODBURY_CHUNK = 20
+
+
+def woodbury(c: Float[Array, "p p"], u: Float[Array, "p r"], v: Float[Array, "p r"]):
+    """(A + U V^T)^-1 from C = A^-1 by the Sherman-Morrison-Woodbury identity."""
+    cu = c @ u
+    vc = v.T @ c
+    cap = jnp.eye(u.shape[1], dtype=c.dtype) + v.T @ cu
+    return c - (cu @ jnp.linalg.inv(cap)) @ vc
