@@ -57,6 +57,8 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
     conv = summary.get("convergence_trial")
     if conv is not None:
         ax.axvline(conv, color="tab:red", ls="--", lw=1, label=f"convergence (trial {conv})")
+    bottom, top = ax.get_ylim()
+    ax.set_ylim(bottom, max(top, -400.0))  # room for the optimum's label
     ax.set_xlabel("trials")
     ax.set_ylabel("sum of rewards per trial")
     ax.set_xlim(1, max(trials[-1], 2))
