@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from vgbp_jax.approx.llr import REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS
@@ -284,7 +285,8 @@ def static_part(cfg: dict[str, Any]) -> tuple:
 
 def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
     """The settings that enter the program as arrays, as a nested dict (env.* excluded: see
-    ``env_params``)."""
+    ``env_params``). Host (NumPy) arrays: they become device arrays when the program is called,
+    without a small compiled op per setting."""
     dtype = dtype or jnp.result_type(float)
     sch = schema(cfg["env.name"])
     flat = {}
@@ -292,7 +294,7 @@ def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
         if sch[k].static or k.startswith("env."):
             continue
         kind = sch[k].kind.rstrip("[]")
-        flat[k] = jnp.asarray(v, dtype=jnp.int32 if kind == "int" else dtype)
+        flat[k] = np.asarray(v, dtype=np.int32 if kind == "int" else dtype)
     return unflatten(flat)
 
 
@@ -303,5 +305,5 @@ def env_params(cfg: dict[str, Any], dtype=None):
     fields = {}
     for f in dataclasses.fields(env_cls.params_type):
         v = cfg[f"env.{f.name}"]
-        fields[f.name] = v if f.metadata.get("static") else jnp.asarray(v, dtype)
+        fields[f.name] = v if f.metadata.get("static") else np.asarray(v, dtype)
     return env_cls.params_type(**fields)

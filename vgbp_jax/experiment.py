@@ -79,7 +79,7 @@ class Program:
     static: dict[str, Any]
     env: Any
     agent: Agent
-    fn: Callable  # jitted (keys[R], hp[R, ...]) -> (returns[R, trials], final agent states)
+    fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], final agent states)
     sharding: Any = None  # how the run axis of the inputs is laid out over devices, if several
 
     def place(self, tree):
@@ -110,7 +110,8 @@ def build(
     trials, steps = static["trials"], static["env.steps"]
     trial = jax.vmap(make_trial(env, agent, steps))
 
-    def program(keys, hp):
+    def program(seeds, hp):
+        keys = run_keys(seeds)
         k_init, k_trials = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
         state = jax.vmap(agent.init)(k_init, hp)
         trial_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, trials))(k_trials), 1, 0)
@@ -155,7 +156,7 @@ def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
     """The traced hyperparameters of ``cfg``, broadcast over ``n_runs`` runs."""
     hp = config.traced_part(cfg, dtype)
     hp["env"] = config.env_params(cfg, dtype)
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n_runs, *jnp.shape(x))), hp)
+    return jax.tree.map(lambda x: np.broadcast_to(x, (n_runs, *np.shape(x))), hp)
 
 
 @dataclasses.dataclass
@@ -191,13 +192,13 @@ def run(
     # Pad the run axis to a multiple of the device count with copies of the last seed; their
     # results are dropped. Each run depends on its own key only, so padding changes nothing else.
     padded = np.concatenate([seeds, np.full((-len(seeds)) % devices, seeds[-1])])
-    keys, hp = prog.place((run_keys(padded), batch_hp(cfg, len(padded))))
+    seed_arr, hp = prog.place((padded.astype(np.uint32), batch_hp(cfg, len(padded))))
     t0 = time.perf_counter()
-    compiled = prog.fn.lower(keys, hp).compile()
+    compiled = prog.fn.lower(seed_arr, hp).compile()
     if on_compiled is not None:
         on_compiled()
     t1 = time.perf_counter()
-    returns, state = compiled(keys, hp)
+    returns, state = compiled(seed_arr, hp)
     returns = np.asarray(jax.block_until_ready(returns))[: len(seeds)]
     t2 = time.perf_counter()
     if len(padded) > len(seeds):  # drop the padding runs (on the host: they span devices)
