@@ -163,7 +163,7 @@ def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
 class RunResult:
     returns: np.ndarray  # (seeds, trials)
     seeds: np.ndarray
-    final_state: Any
+    final_state: Any  # the agents' states after the last trial: NumPy, leading seed axis
     compile_seconds: float
     run_seconds: float
     program: Program
@@ -201,6 +201,7 @@ def run(
     returns, state = compiled(seed_arr, hp)
     returns = np.asarray(jax.block_until_ready(returns))[: len(seeds)]
     t2 = time.perf_counter()
-    if len(padded) > len(seeds):  # drop the padding runs (on the host: they span devices)
-        state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
+    # The final agent states on the host, without the padding runs: a plain pytree of NumPy arrays
+    # whatever devices the run used.
+    state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
     return RunResult(returns, seeds, state, t1 - t0, t2 - t1, prog)
