@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 # Two host devices for the multi-device tests; set before JAX's backend starts. Programs that do
 # not ask for several devices run on the first one, as without the flag.
@@ -10,6 +11,9 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     ).strip()
+
+# Compiled programs of the test session go to a cache of its own, not the user's.
+os.environ.setdefault("VGBP_CACHE_DIR", tempfile.mkdtemp(prefix="vgbp-test-cache-"))
 
 import jax
 import numpy as np

@@ -254,3 +254,17 @@ def test_rerun_needs_force(finished_run):
     old = json.loads(before["summary.json"][0])
     new = json.loads((out / "summary.json").read_text())
     assert new["returns_mean"] == old["returns_mean"]
+
+
+def test_the_compilation_cache_is_used_unless_disabled(tmp_path):
+    """In fresh processes: JAX sets its cache up once per process."""
+    import os
+
+    args = [vgbp_script(), *RUN_ARGS, "--trials", "2", "--devices", "1"]
+    for flag, cache in (([], tmp_path / "on"), (["--no-cache"], tmp_path / "off")):
+        env = {**os.environ, "VGBP_CACHE_DIR": str(cache)}
+        out = tmp_path / f"run-{cache.name}"
+        proc = subprocess.run([*args, *flag, "--out", str(out)], env=env, capture_output=True)
+        assert proc.returncode == 0, proc.stderr
+        written = cache.exists() and any(cache.rglob("*"))
+        assert written == (not flag)  # the compiled program is kept only with the cache on
