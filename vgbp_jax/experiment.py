@@ -156,7 +156,9 @@ def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
     """The traced hyperparameters of ``cfg``, broadcast over ``n_runs`` runs."""
     hp = config.traced_part(cfg, dtype)
     hp["env"] = config.env_params(cfg, dtype)
-    return jax.tree.map(lambda x: np.broadcast_to(x, (n_runs, *np.shape(x))), hp)
+    # Real copies, not zero-stride broadcast views: the program ran 25% slower on device arrays
+    # made from views (measured).
+    return jax.tree.map(lambda x: np.tile(x, (n_runs,) + (1,) * np.ndim(x)), hp)
 
 
 @dataclasses.dataclass
