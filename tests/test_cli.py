@@ -268,3 +268,23 @@ def test_the_compilation_cache_is_used_unless_disabled(tmp_path):
         assert proc.returncode == 0, proc.stderr
         written = cache.exists() and any(cache.rglob("*"))
         assert written == (not flag)  # the compiled program is kept only with the cache on
+
+
+def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch):
+    from vgbp_jax import experiment
+
+    real_run = experiment.run
+
+    def poisoned(cfg, **kwargs):
+        res = real_run(cfg, **kwargs)
+        res.returns = res.returns.copy()
+        res.returns[1, 2] = np.nan  # seed 1, trial 3
+        return res
+
+    monkeypatch.setattr(experiment, "run", poisoned)
+    out = tmp_path / "run"
+    rc, _, err = run_main([*RUN_ARGS, "--out", str(out)])
+    assert rc == 1
+    assert_one_error_line(err)
+    assert "seed 1" in err and "trial 3" in err and NAME in err
+    assert not out.exists() or not any(out.iterdir())

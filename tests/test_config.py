@@ -255,3 +255,10 @@ def test_static_and_traced_parts():
     assert config.static_part(
         load(seeds=3, seed=5, **{"critic.rbf.counts": [6, 6]})
     ) == config.static_part(cfg)
+
+
+def test_a_periodic_rbf_axis_must_span_the_circle():
+    with pytest.raises(config.ConfigError, match="span 2 pi"):
+        config.load("pendulum-vgbp-lstd", {"critic.rbf.low": [-3.0, -25.0]})
+    cfg = config.load("pendulum-vgbp-lstd", {"critic.rbf.high": [3.141592653589793, 10.0]})
+    assert cfg["critic.rbf.high"][1] == 10.0  # the velocity axis is free

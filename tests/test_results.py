@@ -99,7 +99,9 @@ def test_mean_ci95_matches_student_t():
     assert np.all(np.isnan(lo1)) and np.all(np.isnan(hi1))
 
 
-@pytest.mark.parametrize(("n", "w"), [(200, 20), (30, 3), (3, 1), (1, 1), (10, 1), (100, 10)])
+@pytest.mark.parametrize(
+    ("n", "w"), [(200, 20), (30, 3), (3, 1), (1, 1), (10, 1), (100, 10), (25, 3), (35, 4), (15, 2)]
+)
 def test_final_window_is_the_last_10_percent(n, w):
     assert results.final_window(n) == w
 

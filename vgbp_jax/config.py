@@ -241,9 +241,16 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
     for key, n in lengths.items():
         if key in cfg and len(cfg[key]) != n:
             raise ConfigError(f"{key}: expected {n} values, got {len(cfg[key])}")
-    for i, (lo, hi) in enumerate(zip(cfg["critic.rbf.low"], cfg["critic.rbf.high"], strict=True)):
+    bounds = zip(cfg["critic.rbf.low"], cfg["critic.rbf.high"], env().periodic(), strict=True)
+    for i, (lo, hi, periodic) in enumerate(bounds):
         if not lo < hi:
             raise ConfigError(f"critic.rbf.low[{i}] must be below critic.rbf.high[{i}]")
+        if periodic and abs((hi - lo) - 2 * math.pi) > 1e-6:
+            # the grid of an angle wraps around the circle (approx/rbf.py)
+            raise ConfigError(
+                f"critic.rbf.low[{i}] .. critic.rbf.high[{i}] must span 2 pi: dimension {i} is an "
+                "angle"
+            )
     if cfg["model.neighbours"] > cfg["model.memory"]:
         raise ConfigError(
             f"model.neighbours: K = {cfg['model.neighbours']} exceeds the memory size "

@@ -54,8 +54,8 @@ def mean_ci95(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def final_window(n_trials: int) -> int:
-    """The number of trials in 'the last 10%' (at least one)."""
-    return max(1, round(0.1 * n_trials))
+    """The number of trials in 'the last 10%' (at least one), rounding halves up (25 -> 3)."""
+    return max(1, int(0.1 * n_trials + 0.5))
 
 
 def convergence_trial(returns_mean: np.ndarray, final: float, window: int = 5) -> int | None:
