@@ -133,6 +133,7 @@ def cmd_run(args) -> int:
             delay=0.5,
             file=sys.stderr,
             dynamic_ncols=True,
+            mininterval=0.1 if sys.stderr.isatty() else 5.0,  # a log gets a line every 5 s
         )
 
     try:
