@@ -288,3 +288,25 @@ def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch
     assert_one_error_line(err)
     assert "seed 1" in err and "trial 3" in err and NAME in err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_ctrl_c_prints_one_line_exits_130_and_writes_nothing(tmp_path):
+    """SIGINT while the program compiles or runs (the full 20 x 200 run lasts well over 5 s)."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [vgbp_script(), "run", NAME, "--no-progress", "--no-cache", "--out", str(out)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(5.0)  # past the imports, inside compilation or the run
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert err.strip() == "vgbp: interrupted; no results written"
+    assert not out.exists() or not any(out.iterdir())
+    assert time.perf_counter() - t0 < 20  # leaves without finishing the run

@@ -231,7 +231,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no results written", file=sys.stderr)
-        return 130
+        sys.stderr.flush()
+        sys.stdout.flush()
+        # Leave at once: a normal exit would wait for the XLA computation still running in its
+        # threads. Nothing is half-written (results are written after the run, each atomically).
+        os._exit(130)
 
 
 if __name__ == "__main__":

@@ -139,6 +139,13 @@ def available_devices() -> int:
     return len(jax.devices())
 
 
+def wait(x: jax.Array, poll: float = 0.05) -> None:
+    """Wait for an asynchronously dispatched result, polling, so that Ctrl-C (KeyboardInterrupt)
+    reaches Python while XLA computes: a blocking wait in C++ would swallow it until the end."""
+    while not x.is_ready():
+        time.sleep(poll)
+
+
 def resolve_devices(cfg: dict[str, Any]) -> int:
     """The number of devices a run uses: ``devices``, or for 0 (auto) every available device, but
     no more than there are seeds. On a CPU-only machine the CLI makes one host device per core."""
@@ -201,7 +208,8 @@ def run(
         on_compiled()
     t1 = time.perf_counter()
     returns, state = compiled(seed_arr, hp)
-    returns = np.asarray(jax.block_until_ready(returns))[: len(seeds)]
+    wait(returns)
+    returns = np.asarray(returns)[: len(seeds)]
     t2 = time.perf_counter()
     # The final agent states on the host, without the padding runs: a plain pytree of NumPy arrays
     # whatever devices the run used.
