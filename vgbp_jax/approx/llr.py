@@ -87,42 +87,13 @@ def scaled_sq_distance(
     return total
 
 
-def _block_size(n_slots: int, k: int) -> int:
-    """Block size for the two-stage selection: the largest divisor of N up to sqrt(N / K) * 2,
-    so that both stages select from a few hundred values; 1 (plain top_k) if none helps."""
-    target = max(1, int(2 * (n_slots / max(k, 1)) ** 0.5))
-    for b in range(min(target, n_slots), 1, -1):
-        if n_slots % b == 0 and n_slots // b >= k:
-            return b
-    return 1
-
-
-def k_smallest(d2: Float[Array, " N"], k: int) -> Int[Array, " K"]:
-    """Indices of the k smallest values of d2, exactly, in two cheaper stages.
-
-    Split the N values into G blocks of B. The k smallest values lie in blocks whose minimum is at
-    most the k-th smallest value, and there are at most k such blocks, all among the k blocks with
-    the smallest minima (ties aside). So a top_k over the G block minima, then a top_k over the
-    k * B values of the chosen blocks, returns the same set as one top_k over all N values, with
-    G + k B instead of N values to select from (N = 2500, K = 30: 100 + 750).
-    """
-    n = d2.shape[0]
-    b = _block_size(n, k)
-    if b == 1:
-        return jax.lax.top_k(-d2, k)[1]
-    blocks = d2.reshape(n // b, b)
-    _, chosen = jax.lax.top_k(-jnp.min(blocks, axis=1), k)
-    _, j = jax.lax.top_k(-blocks[chosen].reshape(-1), k)
-    return chosen[j // b] * b + j % b
-
-
 def nearest(
     mem: LLRMemory, q: Float[Array, " n"], w: Float[Array, " n"], k: int, periodic: Sequence[bool]
 ):
     """Indices of the K nearest valid samples and a 0/1 weight (0 for empty slots picked while the
     memory holds fewer than K samples)."""
     d2 = jnp.where(mem.valid, scaled_sq_distance(mem.x, q, w, periodic), jnp.inf)
-    idx = k_smallest(d2, k)
+    _, idx = jax.lax.top_k(-d2, k)
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 
