@@ -97,12 +97,7 @@ def _check_out(out: Path, force: bool) -> None:
 
 
 def cmd_run(args) -> int:
-    from vgbp_jax import config
-
-    try:
-        cfg = _run_config(args)
-    except config.ConfigError as exc:
-        raise UsageError(str(exc)) from None
+    cfg = _run_config(args)
     out = args.out or Path("runs") / cfg["experiment"]
     _check_out(out, args.force)
 
@@ -216,19 +211,23 @@ def host_devices(requested: int) -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
 
+def _usage_error(exc: Exception) -> int:
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        host_devices(args.devices)
-        from vgbp_jax import config
-
-        try:
-            return {"run": cmd_run}[args.command](args)
-        except config.ConfigError as exc:
-            raise UsageError(str(exc)) from None
     except UsageError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+        return _usage_error(exc)
+    host_devices(args.devices)
+    from vgbp_jax import config  # imports JAX: after the device flag is set
+
+    try:
+        return {"run": cmd_run}[args.command](args)
+    except (UsageError, config.ConfigError) as exc:
+        return _usage_error(exc)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no results written", file=sys.stderr)
         sys.stderr.flush()

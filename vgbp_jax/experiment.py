@@ -7,7 +7,8 @@ computation, but with the run axis inside, the per-trial progress callback fires
 for the whole batch, not once per run.
 
 Randomness: run ``seed`` gets the key ``fold_in(PRNGKey(0), seed)``; everything it draws derives
-from that key alone, so a seed gives the same numbers alone or in a batch of any size.
+from that key alone, whatever else runs beside it. (Its results agree alone and in a batch to
+rounding only: XLA's batched linear algebra rounds differently for different batch sizes.)
 """
 
 from __future__ import annotations
