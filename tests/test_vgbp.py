@@ -275,13 +275,11 @@ def test_agent_greedy_uses_the_model_action_jacobian(x64):
         assert abs(want) > 1e-3
         # act() explores only on steps k % 3 == 0
         for k in (1, 2, 4):
-            a = np.asarray(
-                agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(k), hp), k, hp)
-            )
+            a, _ = agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(k), hp), k, hp)
+            a = np.asarray(a)
             np.testing.assert_allclose(a, got, rtol=1e-12)
-        a = np.asarray(
-            agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(0), hp), 3, hp)
-        )
+        a, _ = agent.act(state, jnp.asarray(s), agent.draw(jax.random.PRNGKey(0), hp), 3, hp)
+        a = np.asarray(a)
         assert abs(a[0] - got[0]) > 1e-6 or abs(got[0]) == 3.0
 
 

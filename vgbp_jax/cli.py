@@ -1,7 +1,8 @@
 """The ``vgbp`` command line.
 
     vgbp run EXPERIMENT [--seeds N] [--seed S] [--trials T] [--out DIR] [--set KEY=VALUE ...]
-                        [--x64] [--no-progress] [--force]
+                        [--devices D] [--x64] [--no-progress] [--no-cache] [--force]
+    vgbp plot DIR [DIR ...] [--out FILE] [--seed S]
 
 Bad input exits with status 2 and one line on stderr, before anything is compiled or written.
 """
@@ -9,6 +10,7 @@ Bad input exits with status 2 and one line on stderr, before anything is compile
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 from pathlib import Path
@@ -76,7 +78,50 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--force", action="store_true", help="overwrite results already in --out")
+    plot = sub.add_parser(
+        "plot", help="compare runs (Fig. 2(h)); policy map and trajectory of each run"
+    )
+    plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="output folders of runs")
+    plot.add_argument(
+        "--out", type=Path, default=Path("comparison.png"), help="comparison figure to write"
+    )
+    plot.add_argument("--seed", type=_nonnegative_int, help="seed of the maps (default: first)")
     return parser
+
+
+def cmd_plot(args) -> int:
+    """The comparison figure to --out, and policy_map.png / trajectory.png into each run's DIR."""
+    for d in args.dirs:
+        if not (d / "summary.json").is_file() or not (d / "results.nc").is_file():
+            raise UsageError(f"{d} holds no run results (summary.json and results.nc)")
+    if args.out.suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise UsageError(f"--out {args.out}: expected a .png, .pdf or .svg file")
+    if not args.out.parent.is_dir():
+        raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
+
+    from vgbp_jax import plots, results
+
+    summaries = [results.load_summary(d) for d in args.dirs]
+    datasets = [results.open_results(d) for d in args.dirs]
+    for d, ds in zip(args.dirs, datasets, strict=True):
+        if args.seed is not None and args.seed not in ds.seed.values:
+            raise UsageError(f"{d} has no seed {args.seed}")
+    results.atomic_write(args.out, lambda p: plots.comparison(summaries, p))
+    written = [str(args.out)]
+    figures = {"trajectory.png": ("greedy_states", plots.trajectory)}
+    figures["policy_map.png"] = ("policy", plots.policy_map)
+    for d, ds in zip(args.dirs, datasets, strict=True):
+        for name, (needs, draw) in figures.items():
+            if needs in ds:
+                results.atomic_write(d / name, functools.partial(_draw, draw, ds, args.seed))
+                written.append(str(d / name))
+        ds.close()
+    print(f"wrote {', '.join(written)}")
+    return 0
+
+
+def _draw(draw, ds, seed, path) -> None:
+    draw(ds, seed, path)
 
 
 def _run_config(args) -> dict:
@@ -166,7 +211,11 @@ def cmd_run(args) -> int:
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
-    results.write_dataset(out / "results.nc", results.dataset(res.returns, res.seeds, attrs))
+    evaluation = experiment.evaluate(res.program, res.final_state, res.hp)
+    ds = results.dataset(
+        res.returns, res.seeds, attrs, evaluation, res.program.env, float(cfg["env.dt"])
+    )
+    results.write_dataset(out / "results.nc", ds)
     results.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))
     results.write_summary(out / "summary.json", summary)  # last: its presence marks a whole run
     conv = summary["convergence_trial"]
@@ -221,11 +270,11 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
         return _usage_error(exc)
-    host_devices(args.devices)
+    host_devices(getattr(args, "devices", 1))
     from vgbp_jax import config  # imports JAX: after the device flag is set
 
     try:
-        return {"run": cmd_run}[args.command](args)
+        return {"run": cmd_run, "plot": cmd_plot}[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
     except KeyboardInterrupt:

@@ -23,7 +23,8 @@ from vgbp_jax.approx.llr import REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS
 from vgbp_jax.envs import REGISTRY as ENVS
 
-ALGORITHMS = ("vgbp-lstd",)
+ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "sarsa")
+RATE_SCHEDULES = ("constant", "polynomial")
 
 
 class ConfigError(ValueError):
@@ -115,8 +116,106 @@ def _env_settings(name: str) -> dict[str, Setting]:
     return out
 
 
-def schema(env_name: str = "pendulum") -> dict[str, Setting]:
-    """Every key an experiment may set, with the paper's pendulum VGBP-LSTD values as defaults."""
+def _rate_settings(prefix: str, alpha: float) -> dict[str, Setting]:
+    """The learning rate of one learner (``critic`` or ``actor``), an optax schedule
+    (agents/rates.py): constant ``alpha``, or a polynomial decay from ``alpha`` to
+    ``alpha * schedule_end`` over ``schedule_steps`` updates."""
+    return {
+        f"{prefix}.alpha": Setting("float", alpha, **POSITIVE, doc="learning rate"),
+        f"{prefix}.schedule": Setting(
+            "str", "constant", static=True, choices=RATE_SCHEDULES, doc="learning-rate schedule"
+        ),
+        f"{prefix}.schedule_steps": Setting(
+            "int", 100_000, static=True, lo=1, hi=10**9, doc="updates over which the rate decays"
+        ),
+        f"{prefix}.schedule_end": Setting(
+            "float", 0.1, lo=0.0, hi=1.0, doc="final rate as a fraction of alpha"
+        ),
+        f"{prefix}.schedule_power": Setting("float", 1.0, **POSITIVE, doc="decay exponent"),
+    }
+
+
+def _rbf_settings() -> dict[str, Setting]:
+    """A normalised RBF grid, eqs. (23)-(25): 20 x 20 over [-pi, pi] x [-25, 25] (Section VI-A)."""
+    return {
+        "critic.rbf.counts": Setting("int[]", [20, 20], static=True, lo=1, hi=10_000),
+        "critic.rbf.low": Setting("float[]", [-math.pi, -25.0]),
+        "critic.rbf.high": Setting("float[]", [math.pi, 25.0]),
+    }
+
+
+def _llr_settings(prefix: str, memory: int, neighbours: int, scaling: list[float]):
+    """A fixed-size LLR memory, eqs. (20)-(22): N, K, diag(W), ridge and replacement rule."""
+    return {
+        f"{prefix}.memory": Setting("int", memory, static=True, lo=1, hi=10_000_000, doc="N"),
+        f"{prefix}.neighbours": Setting(
+            "int", neighbours, static=True, lo=1, hi=10_000_000, doc="K"
+        ),
+        f"{prefix}.scaling": Setting("float[]", scaling, **NONNEGATIVE, doc="diag(W)"),
+        f"{prefix}.ridge": Setting("float", 1e-6, **POSITIVE),
+        f"{prefix}.replace": Setting("str", "fifo", static=True, choices=REPLACEMENT_RULES),
+    }
+
+
+def _model_settings() -> dict[str, Setting]:
+    """The LLR process model of VGBP and MLAC, eq. (32); Table II."""
+    s = _llr_settings("model", 2500, 30, [1.0, 0.1, 1.0])
+    s["model.query_action"] = Setting("str", "zero", static=True, choices=("zero", "previous"))
+    return s
+
+
+def _gaussian_exploration() -> dict[str, Setting]:
+    """Eq. (31) and Section VI-A.2: epsilon ~ N(0, sigma^2) once every three steps."""
+    return {
+        "explore.sigma": Setting("float", 1.0, **NONNEGATIVE, doc="std of epsilon"),
+        "explore.every": Setting("int", 3, lo=1, hi=1_000_000, doc="explore once every n steps"),
+    }
+
+
+def _llr_critic() -> dict[str, Setting]:
+    """The LLR critic of VGBP-LLR and MLAC (Section III-B, eqs. (15)-(17); Table II)."""
+    return {
+        "critic.lambda": Setting("float", 0.65, lo=0.0, hi=1.0, doc="trace decay"),
+        **_rate_settings("critic", 0.1),
+        **_llr_settings("critic", 2000, 20, [1.0, 0.1]),
+    }
+
+
+def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
+    """The keys of one algorithm, with the paper's pendulum values as defaults."""
+    if algorithm == "vgbp-lstd":  # LSTD(lambda) over a normalised RBF grid, eqs. (36)-(39)
+        return {
+            "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
+            "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
+            "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
+            **_rbf_settings(),
+            **_model_settings(),
+            **_gaussian_exploration(),
+        }
+    if algorithm == "vgbp-llr":  # Section V-B: the VGBP action with an LLR critic
+        return {**_llr_critic(), **_model_settings(), **_gaussian_exploration()}
+    if algorithm == "mlac":  # Section III-B, Table II
+        return {
+            **_llr_critic(),
+            **_rate_settings("actor", 0.04),
+            **_llr_settings("actor", 2000, 9, [1.0, 0.1]),
+            **_model_settings(),
+            **_gaussian_exploration(),
+        }
+    if algorithm == "sarsa":  # Section III-A and VI-A.3, eqs. (10)-(14), (43)
+        return {
+            "critic.lambda": Setting("float", 0.85, lo=0.0, hi=1.0, doc="trace decay"),
+            **_rate_settings("critic", 0.5),
+            **_rbf_settings(),
+            "actions": Setting("float[]", [-3.0, 0.0, 3.0], static=True, doc="the action set"),
+            "explore.epsilon_min": Setting("float", 0.1, lo=0.0, hi=1.0, doc="eq. (43)"),
+            "explore.epsilon_decay": Setting("float", 0.96, lo=0.0, hi=1.0, doc="eq. (43)"),
+        }
+    raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+
+
+def schema(env_name: str = "pendulum", algorithm: str = "vgbp-lstd") -> dict[str, Setting]:
+    """Every key an experiment of ``algorithm`` on ``env_name`` may set, with defaults."""
     s = {
         "experiment": Setting("str", "experiment", static=True, doc="name written to summary.json"),
         "algorithm": Setting("str", "vgbp-lstd", static=True, choices=ALGORITHMS),
@@ -128,24 +227,8 @@ def schema(env_name: str = "pendulum") -> dict[str, Setting]:
         ),
         "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
         "env.name": Setting("str", "pendulum", static=True, choices=tuple(ENVS)),
-        # Critic: LSTD(lambda) over a normalised RBF grid, eqs. (23)-(25), (36)-(39).
-        "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
-        "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
-        "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
-        "critic.rbf.counts": Setting("int[]", [20, 20], static=True, lo=1, hi=10_000),
-        "critic.rbf.low": Setting("float[]", [-math.pi, -25.0]),
-        "critic.rbf.high": Setting("float[]", [math.pi, 25.0]),
-        # Process model: LLR, eqs. (20)-(22), (32); Table II.
-        "model.memory": Setting("int", 2500, static=True, lo=1, hi=10_000_000, doc="N"),
-        "model.neighbours": Setting("int", 30, static=True, lo=1, hi=10_000_000, doc="K"),
-        "model.scaling": Setting("float[]", [1.0, 0.1, 1.0], **NONNEGATIVE, doc="diag(W)"),
-        "model.ridge": Setting("float", 1e-6, **POSITIVE),
-        "model.replace": Setting("str", "fifo", static=True, choices=REPLACEMENT_RULES),
-        "model.query_action": Setting("str", "zero", static=True, choices=("zero", "previous")),
-        # Exploration, eq. (31) and Section VI-A.2.
-        "explore.sigma": Setting("float", 1.0, **NONNEGATIVE, doc="std of epsilon"),
-        "explore.every": Setting("int", 3, lo=1, hi=1_000_000, doc="explore once every n steps"),
     }
+    s.update(_algorithm_settings(algorithm))
     s.update(_env_settings(env_name))
     return s
 
@@ -214,9 +297,14 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     env_name = flat.get("env.name", "pendulum")
     if env_name not in ENVS:
         raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
-    sch = schema(env_name)
+    algorithm = flat.get("algorithm", "vgbp-lstd")
+    if algorithm not in ALGORITHMS:
+        raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    sch = schema(env_name, algorithm)
     for key in flat:
         if key not in sch:
+            if any(key in schema(env_name, other) for other in ALGORITHMS):
+                raise ConfigError(f"{key}: not a setting of algorithm {algorithm}")
             hint = difflib.get_close_matches(key, list(sch), n=1)
             raise ConfigError(
                 f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "")
@@ -234,6 +322,8 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
         "critic.rbf.low": d,
         "critic.rbf.high": d,
         "model.scaling": d + a,
+        "critic.scaling": d,
+        "actor.scaling": d,
         "env.q": d,
         "env.p": a,
         "env.s0": d,
@@ -241,6 +331,30 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
     for key, n in lengths.items():
         if key in cfg and len(cfg[key]) != n:
             raise ConfigError(f"{key}: expected {n} values, got {len(cfg[key])}")
+    if "actions" in cfg:
+        if a != 1:
+            raise ConfigError(f"actions: a discrete set needs a 1-D action; {env.name} has {a}")
+        if len(cfg["actions"]) < 2:
+            raise ConfigError("actions: expected at least two actions")
+        for i, u in enumerate(cfg["actions"]):
+            if abs(u) > cfg["env.a_max"]:
+                raise ConfigError(f"actions[{i}]: {u} lies outside [-env.a_max, env.a_max]")
+    if "critic.rbf.counts" in cfg:
+        _check_rbf(cfg, env)
+    for prefix in ("model", "critic", "actor"):
+        n, k = cfg.get(f"{prefix}.memory"), cfg.get(f"{prefix}.neighbours")
+        if n is not None and k > n:
+            raise ConfigError(
+                f"{prefix}.neighbours: K = {k} exceeds the memory size {prefix}.memory = {n}"
+            )
+    if cfg["devices"] > 1 and cfg.get("critic.solver") == "solve":
+        # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
+        # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
+        # 20 x 20 systems run fine.
+        raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
+
+
+def _check_rbf(cfg: dict[str, Any], env) -> None:
     bounds = zip(cfg["critic.rbf.low"], cfg["critic.rbf.high"], env().periodic(), strict=True)
     for i, (lo, hi, periodic) in enumerate(bounds):
         if not lo < hi:
@@ -251,16 +365,6 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
                 f"critic.rbf.low[{i}] .. critic.rbf.high[{i}] must span 2 pi: dimension {i} is an "
                 "angle"
             )
-    if cfg["model.neighbours"] > cfg["model.memory"]:
-        raise ConfigError(
-            f"model.neighbours: K = {cfg['model.neighbours']} exceeds the memory size "
-            f"N = {cfg['model.memory']}"
-        )
-    if cfg["devices"] > 1 and cfg["critic.solver"] == "solve":
-        # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
-        # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
-        # 20 x 20 systems run fine.
-        raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
     p = math.prod(cfg["critic.rbf.counts"])
     if p > 20_000:
         raise ConfigError(f"critic.rbf.counts: {p} basis functions is more than 20000")
@@ -281,7 +385,7 @@ def load(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def static_part(cfg: dict[str, Any]) -> tuple:
     """The hashable settings that select a compiled program."""
-    sch = schema(cfg["env.name"])
+    sch = schema(cfg["env.name"], cfg["algorithm"])
     skip = ("experiment", "seeds", "seed", "devices")  # these never change the per-run program
     return tuple(
         (k, tuple(v) if isinstance(v, list) else v)
@@ -295,7 +399,7 @@ def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
     ``env_params``). Host (NumPy) arrays: they become device arrays when the program is called,
     without a small compiled op per setting."""
     dtype = dtype or jnp.result_type(float)
-    sch = schema(cfg["env.name"])
+    sch = schema(cfg["env.name"], cfg["algorithm"])
     flat = {}
     for k, v in cfg.items():
         if sch[k].static or k.startswith("env."):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +40,8 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
     Returns (agent_state, return), the return being the undiscounted sum of rewards of the trial.
     """
 
-    def trial(agent_state, key, hp):
+    def trial(agent_state, key, index, hp):
+        """Trial number ``index`` (0-based; an environment may start each trial elsewhere)."""
         env_p = hp["env"]
         k_reset, k_draw, k_env = jax.random.split(key, 3)
         # All of the trial's random numbers up front (see agents/base.py): draw t is used by the
@@ -48,8 +49,8 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
         noise = jax.vmap(agent.draw, in_axes=(0, None))(jax.random.split(k_draw, steps + 1), hp)
         first = jax.tree.map(lambda x: x[0], noise)
         later = jax.tree.map(lambda x: x[1:], noise)
-        obs, env_state = env.reset(k_reset, env_p)
-        action = agent.act(agent_state, obs, first, jnp.int32(0), hp)
+        obs, env_state = env.reset(k_reset, env_p, index)
+        action, agent_state = agent.act(agent_state, obs, first, jnp.int32(0), hp)
         alive = jnp.ones((), obs.dtype)  # 0 once the trial has reached a terminal state
 
         def step(carry, xs):
@@ -60,7 +61,7 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
             applied = jnp.clip(action, -env_p.a_max, env_p.a_max)
             tr = Transition(obs, applied, r * alive, obs_next, terminal, alive)
             agent_state = agent.observe(agent_state, tr, noise, hp)
-            action = agent.act(agent_state, obs_next, noise, k + 1, hp)
+            action, agent_state = agent.act(agent_state, obs_next, noise, k + 1, hp)
             alive = alive * (1.0 - terminal)
             return (agent_state, env_state, obs_next, action, alive), tr
 
@@ -109,7 +110,7 @@ def build(
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
     trials, steps = static["trials"], static["env.steps"]
-    trial = jax.vmap(make_trial(env, agent, steps))
+    trial = jax.vmap(make_trial(env, agent, steps), in_axes=(0, 0, None, 0))
 
     def program(seeds, hp):
         keys = run_keys(seeds)
@@ -119,7 +120,7 @@ def build(
 
         def body(state, xs):
             i, keys = xs
-            state, ret = trial(state, keys, hp)
+            state, ret = trial(state, keys, i, hp)
             if on_trial is not None:
                 jax.debug.callback(on_trial, i)
             return state, ret
@@ -136,6 +137,61 @@ def build(
     return Program(static, env, agent, jax.jit(program), sharding)
 
 
+class Evaluation(NamedTuple):
+    """The learned greedy policies of a run, for policy maps and trajectories (Fig. 2, Fig. 3).
+
+    ``policy``: the greedy action over a grid of the first two state components (only for
+    environments with a two-dimensional state); ``states``/``actions``/``rewards``: a trial of the
+    greedy policy (no exploration, no learning) from the first trial's start state."""
+
+    policy: np.ndarray | None  # (runs, n0, n1, action_dim)
+    grid: tuple[np.ndarray, np.ndarray] | None
+    states: np.ndarray  # (runs, steps + 1, state_dim)
+    actions: np.ndarray  # (runs, steps, action_dim)
+    rewards: np.ndarray  # (runs, steps)
+
+
+POLICY_GRID = 61  # points per axis of a policy map
+
+
+def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
+    """Greedy policy map and greedy trajectory of every run's agent ``state``."""
+    env, agent, steps = prog.env, prog.agent, prog.steps
+
+    def rollout(agent_state, hp):
+        env_p = hp["env"]
+        obs, env_state = env.reset(jax.random.PRNGKey(0), env_p, 0)
+
+        def step(carry, _):
+            obs, env_state = carry
+            a = jnp.clip(agent.greedy(agent_state, obs, hp), -env_p.a_max, env_p.a_max)
+            obs_next, env_state, r, _, _ = env.step(jax.random.PRNGKey(0), env_state, a, env_p)
+            return (obs_next, env_state), (obs_next, a, r)
+
+        _, (s, a, r) = jax.lax.scan(step, (obs, env_state), None, length=steps)
+        return jnp.concatenate([obs[None], s]), a, r
+
+    bounds = getattr(env, "map_bounds", None)
+    grid = None
+    if bounds is not None:
+        grid = tuple(np.linspace(lo, hi, POLICY_GRID) for lo, hi in bounds)
+
+    def policy_map(agent_state, hp):
+        mesh = jnp.stack(jnp.meshgrid(*grid, indexing="ij"), -1).astype(hp["gamma"].dtype)
+        flat = mesh.reshape(-1, 2)
+        acts = jax.lax.map(lambda s: agent.greedy(agent_state, s, hp), flat, batch_size=512)
+        return acts.reshape(POLICY_GRID, POLICY_GRID, -1)
+
+    def fn(state, hp):
+        s, a, r = jax.vmap(rollout)(state, hp)
+        pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
+        return pol, s, a, r
+
+    pol, s, a, r = jax.jit(fn)(state, hp)
+    as_np = None if pol is None else np.asarray(pol)
+    return Evaluation(as_np, grid, np.asarray(s), np.asarray(a), np.asarray(r))
+
+
 def available_devices() -> int:
     return len(jax.devices())
 
@@ -150,7 +206,7 @@ def wait(x: jax.Array, poll: float = 0.05) -> None:
 def resolve_devices(cfg: dict[str, Any]) -> int:
     """The number of devices a run uses: ``devices``, or for 0 (auto) every available device, but
     no more than there are seeds. On a CPU-only machine the CLI makes one host device per core."""
-    if cfg["devices"] == 0 and cfg["critic.solver"] == "solve":
+    if cfg["devices"] == 0 and cfg.get("critic.solver") == "solve":
         return 1  # see config._check_consistency: this solver must not run on several devices
     want = cfg["devices"] or available_devices()
     if want > available_devices():
@@ -174,6 +230,7 @@ class RunResult:
     returns: np.ndarray  # (seeds, trials)
     seeds: np.ndarray
     final_state: Any  # the agents' states after the last trial: NumPy, leading seed axis
+    hp: Any  # the traced hyperparameters of each seed (NumPy, leading seed axis)
     compile_seconds: float
     run_seconds: float
     program: Program
@@ -215,4 +272,5 @@ def run(
     # The final agent states on the host, without the padding runs: a plain pytree of NumPy arrays
     # whatever devices the run used.
     state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
-    return RunResult(returns, seeds, state, t1 - t0, t2 - t1, prog)
+    hp = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], hp)
+    return RunResult(returns, seeds, state, hp, t1 - t0, t2 - t1, prog)

@@ -1,4 +1,6 @@
-"""Figures: the learning curve of one run, drawn as the paper's Fig. 2 and Fig. 4."""
+"""Figures drawn as the paper draws them: the learning curve of one run (Fig. 2, Fig. 4), the
+comparison of several runs (Fig. 2(h)), a policy map (Fig. 2(b, d, f)) and a greedy trajectory
+(Fig. 3)."""
 
 from __future__ import annotations
 
@@ -30,8 +32,7 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
         lw=0,
         label="max and min bounds",
     )
-    lo = np.array([np.nan if v is None else v for v in summary["ci95_low"]], float)
-    hi = np.array([np.nan if v is None else v for v in summary["ci95_high"]], float)
+    lo, hi = _band(summary["ci95_low"]), _band(summary["ci95_high"])
     ax.fill_between(
         trials,
         lo,
@@ -42,18 +43,7 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
         label="95% confidence region for the mean",
     )
     ax.plot(trials, mean, color="tab:blue", lw=1.5, label="mean")
-    for label, value in REFERENCE_LINES.get(summary["env"], {}).items():
-        ax.axhline(value, color="0.4", ls=":", lw=1)
-        ax.annotate(
-            label,
-            (trials[0], value),
-            xytext=(4, 3),
-            textcoords="offset points",
-            ha="left",
-            va="bottom",
-            fontsize=8,
-            color="0.3",
-        )
+    _reference_lines(ax, summary["env"])
     conv = summary.get("convergence_trial")
     if conv is not None:
         ax.axvline(conv, color="tab:red", ls="--", lw=1, label=f"convergence (trial {conv})")
@@ -62,9 +52,7 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
     ax.set_xlabel("trials")
     ax.set_ylabel("sum of rewards per trial")
     ax.set_xlim(1, max(trials[-1], 2))
-    minutes = summary["trial_seconds"] / 60.0
-    top = ax.secondary_xaxis("top", functions=(lambda t: t * minutes, lambda m: m / minutes))
-    top.set_xlabel("interaction time [min]")
+    _minutes_axis(ax, summary["trial_seconds"])
     ax.set_title(
         f"{summary['experiment']}: {summary['seeds']} seeds, "
         f"final {summary['final_return_mean']:.0f}",
@@ -72,6 +60,106 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
     )
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _reference_lines(ax: plt.Axes, env: str) -> None:
+    """The optimum and the zero-action return of REFERENCE.md, as dotted lines."""
+    for label, value in REFERENCE_LINES.get(env, {}).items():
+        ax.axhline(value, color="0.4", ls=":", lw=1)
+        ax.annotate(
+            label, (1, value), xytext=(4, 3), textcoords="offset points", fontsize=8, color="0.3"
+        )
+
+
+def _minutes_axis(ax: plt.Axes, trial_seconds: float) -> None:
+    """A second x axis on top: interaction time in minutes."""
+    minutes = trial_seconds / 60.0
+    top = ax.secondary_xaxis("top", functions=(lambda t: t * minutes, lambda m: m / minutes))
+    top.set_xlabel("interaction time [min]")
+
+
+def _band(values) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def comparison(summaries: list[dict[str, Any]], path: Path | None = None) -> plt.Figure:
+    """Several runs' mean learning curves with their 95% confidence bands on one axis (Fig. 2(h)),
+    interaction time in minutes on the top axis (from the first run's trial length)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5), layout="constrained")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, summary in enumerate(summaries):
+        colour = colours[i % len(colours)]
+        mean = np.asarray(summary["returns_mean"], float)
+        trials = np.arange(1, len(mean) + 1)
+        lo, hi = _band(summary["ci95_low"]), _band(summary["ci95_high"])
+        ax.fill_between(trials, lo, hi, color=colour, alpha=0.25, lw=0)
+        conv = summary.get("convergence_trial")
+        label = f"{summary['algorithm']} ({summary['seeds']} seeds"
+        label += f", converged at trial {conv})" if conv is not None else ")"
+        ax.plot(trials, mean, color=colour, lw=1.4, label=label)
+    envs = {s["env"] for s in summaries}
+    if len(envs) == 1:
+        _reference_lines(ax, envs.pop())
+    ax.set_xlabel("trials")
+    ax.set_ylabel("sum of rewards per trial")
+    ax.set_xlim(1, max(2, max(len(s["returns_mean"]) for s in summaries)))
+    _minutes_axis(ax, summaries[0]["trial_seconds"])
+    ax.set_title("mean return with 95% confidence regions for the mean", fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def policy_map(ds, seed: int | None = None, path: Path | None = None) -> plt.Figure:
+    """The greedy action of one seed's final agent over the state grid (Fig. 2(b, d, f))."""
+    seed = int(ds.seed[0]) if seed is None else seed
+    pol = ds["policy"].sel(seed=seed).isel(action=0)
+    x0, x1 = pol.dims
+    fig, ax = plt.subplots(figsize=(5.5, 4.2), layout="constrained")
+    mesh = ax.pcolormesh(ds[x0], ds[x1], pol.T, cmap="RdBu_r", shading="nearest")
+    fig.colorbar(mesh, ax=ax, label=f"action [{ds['policy'].attrs.get('units', '')}]")
+    traj = ds["greedy_states"].sel(seed=seed)
+    ax.plot(traj.isel(state=0), traj.isel(state=1), "k.", ms=2, label="greedy trajectory")
+    ax.set_xlabel(f"{x0.removeprefix('map_')} [{ds[x0].attrs.get('units', '')}]")
+    ax.set_ylabel(f"{x1.removeprefix('map_')} [{ds[x1].attrs.get('units', '')}]")
+    ax.set_xlim(float(ds[x0][0]), float(ds[x0][-1]))
+    ax.set_ylim(float(ds[x1][0]), float(ds[x1][-1]))
+    ax.set_title(f"{ds.attrs.get('experiment', '')}: policy of seed {seed}", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, path)
+
+
+def trajectory(ds, seed: int | None = None, path: Path | None = None) -> plt.Figure:
+    """A trial of one seed's final greedy policy: each state component and action against time
+    (Fig. 3)."""
+    seed = int(ds.seed[0]) if seed is None else seed
+    states, actions = ds["greedy_states"].sel(seed=seed), ds["greedy_actions"].sel(seed=seed)
+    n_s, n_a = states.sizes["state"], actions.sizes["action"]
+    fig, axes = plt.subplots(n_s + n_a, 1, figsize=(6, 1.6 * (n_s + n_a) + 0.6), sharex=True)
+    units = states.attrs.get("units", "").split(", ")
+    a_units = actions.attrs.get("units", "").split(", ")
+    for i, ax in enumerate(axes[:n_s]):
+        ax.plot(ds["time"], states.isel(state=i), color="tab:blue", lw=1.2)
+        unit = units[i] if i < len(units) else ""
+        ax.set_ylabel(f"{ds.state[i].values!s} [{unit}]")
+    for j, ax in enumerate(axes[n_s:]):
+        ax.step(ds["step_time"], actions.isel(action=j), where="post", color="tab:red", lw=1.2)
+        unit = a_units[j] if j < len(a_units) else ""
+        ax.set_ylabel(f"{ds.action[j].values!s} [{unit}]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time [s]")
+    ret = float(ds["greedy_return"].sel(seed=seed))
+    fig.suptitle(
+        f"{ds.attrs.get('experiment', '')}: greedy policy of seed {seed}, return {ret:.0f}",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: Path | None) -> plt.Figure:
     if path is not None:
         fig.savefig(path, dpi=120)
         plt.close(fig)

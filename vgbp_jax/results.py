@@ -78,8 +78,21 @@ def convergence_trial(returns_mean: np.ndarray, final: float, window: int = 5) -
     return k if k <= len(r) else None
 
 
-def dataset(returns: np.ndarray, seeds: np.ndarray, attrs: dict[str, Any]) -> xr.Dataset:
-    """Returns as an xarray Dataset with dims (seed, trial); ``seed`` holds the seed indices."""
+def dataset(
+    returns: np.ndarray,
+    seeds: np.ndarray,
+    attrs: dict[str, Any],
+    evaluation: Any = None,
+    env: Any = None,
+    dt: float | None = None,
+) -> xr.Dataset:
+    """Returns as an xarray Dataset with dims (seed, trial); ``seed`` holds the seed indices.
+
+    With an ``evaluation`` (experiment.Evaluation) of the final agents it also holds what the
+    figures of ``vgbp plot`` need: ``greedy_states`` (seed, time, state), ``greedy_actions``
+    (seed, step, action), ``greedy_return`` (seed) and, for a two-dimensional state,
+    ``policy`` (seed, <state 0>, <state 1>, action): the greedy action over a grid.
+    """
     _n_seeds, n_trials = returns.shape
     ds = xr.Dataset(
         {"returns": (("seed", "trial"), np.asarray(returns, np.float64))},
@@ -89,8 +102,38 @@ def dataset(returns: np.ndarray, seeds: np.ndarray, attrs: dict[str, Any]) -> xr
         },
     )
     ds["returns"].attrs.update(long_name="sum of rewards per trial", units="1")
+    if evaluation is not None:
+        _add_evaluation(ds, evaluation, env, dt)
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in attrs.items()})
     return ds
+
+
+def _add_evaluation(ds: xr.Dataset, ev: Any, env: Any, dt: float) -> None:
+    d, n_a = ev.states.shape[-1], ev.actions.shape[-1]
+    names = getattr(env, "state_names", tuple(f"s{i}" for i in range(d)))
+    units = getattr(env, "state_units", ("",) * d)
+    a_names = getattr(env, "action_names", tuple(f"a{i}" for i in range(n_a)))
+    a_units = getattr(env, "action_units", ("",) * n_a)
+    steps = ev.actions.shape[1]
+    ds.coords["state"] = list(names)
+    ds.coords["action"] = list(a_names)
+    ds.coords["time"] = np.arange(steps + 1) * dt
+    ds.coords["step_time"] = ("step", np.arange(steps) * dt)
+    ds["greedy_states"] = (("seed", "time", "state"), np.asarray(ev.states, np.float64))
+    ds["greedy_actions"] = (("seed", "step", "action"), np.asarray(ev.actions, np.float64))
+    ds["greedy_return"] = ("seed", np.asarray(ev.rewards, np.float64).sum(axis=1))
+    ds["greedy_states"].attrs.update(long_name="greedy trajectory", units=", ".join(units))
+    ds["greedy_actions"].attrs.update(long_name="greedy actions", units=", ".join(a_units))
+    ds["greedy_return"].attrs.update(long_name="return of the final greedy policy")
+    ds["time"].attrs.update(units="s")
+    if ev.policy is not None:
+        x0, x1 = (f"map_{n}" for n in names[:2])
+        ds.coords[x0] = np.asarray(ev.grid[0], np.float64)
+        ds.coords[x1] = np.asarray(ev.grid[1], np.float64)
+        ds[x0].attrs.update(units=units[0])
+        ds[x1].attrs.update(units=units[1])
+        ds["policy"] = (("seed", x0, x1, "action"), np.asarray(ev.policy, np.float64))
+        ds["policy"].attrs.update(long_name="greedy action of the final agent", units=a_units[0])
 
 
 def _none_if_nan(values) -> list:

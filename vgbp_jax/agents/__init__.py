@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from vgbp_jax.agents import vgbp
+from vgbp_jax.agents import mlac, sarsa, vgbp
 from vgbp_jax.agents.base import Agent, Transition
 
-BUILDERS = {"vgbp-lstd": vgbp.make}
+BUILDERS = {"vgbp-lstd": vgbp.make, "vgbp-llr": vgbp.make, "mlac": mlac.make, "sarsa": sarsa.make}
 
 
 def make(static: dict[str, Any], env) -> Agent:

@@ -5,9 +5,17 @@ trials and steps, so no agent re-implements them.
 
 - ``init(key, hp) -> state``
 - ``draw(key, hp) -> noise``: the random numbers one step needs (exploration noise, ...)
-- ``act(state, obs, noise, k, hp) -> action``: the action for step k of the trial in observation obs
+- ``act(state, obs, noise, k, hp) -> (action, state)``: the action for step k of the trial in
+  observation obs; the returned state may remember what acting looked up (a critic's value at obs,
+  the neighbours of obs in a memory) or do learning that needs the action (Sarsa's update)
 - ``observe(state, transition, noise, hp) -> state``: per-step learning (for example a model sample)
 - ``end_of_trial(state, trajectory, hp) -> state``: per-trial learning from the stacked transitions
+- ``greedy(state, obs, hp) -> action``: the learned policy without exploration (for policy maps
+  and test trajectories); it leaves the state alone
+
+The loop calls ``act`` at the start of a trial and then, every step, ``observe`` followed by
+``act`` in the new state (Algorithm 1's order), also after the last step, whose action is not
+applied.
 
 The loop calls ``draw`` for all steps of a trial at once, before the step scan: random-number
 generation is then a few large ops per trial instead of a chain of small ones in every step (on
@@ -41,7 +49,7 @@ class Agent(NamedTuple):
     name: str
     init: Callable[[jax.Array, Any], Any]
     draw: Callable[[jax.Array, Any], Any]
-    act: Callable[[Any, jax.Array, Any, jax.Array, Any], jax.Array]
+    act: Callable[[Any, jax.Array, Any, jax.Array, Any], tuple[jax.Array, Any]]
     observe: Callable[[Any, Transition, Any, Any], Any]
     end_of_trial: Callable[[Any, Transition, Any], Any]
     greedy: Callable[[Any, jax.Array, Any], jax.Array]  # the policy without exploration

@@ -1,34 +1,37 @@
-"""Value-Gradient Based Policy with an LSTD(lambda) RBF critic and an LLR process model (Section V,
-Algorithm 1).
+"""Value-Gradient Based Policy (Section V, Algorithm 1) with an LLR process model and either
+critic of the paper: VGBP-LSTD (RBFs and LSTD(lambda), Section VI-A.4) or VGBP-LLR (an LLR critic
+with a learning rate, Section V-B).
 
 Per step (Algorithm 1, lines 4-17): the transition (s_k, a_k | s_{k+1}) goes into the process-model
-memory M^P (line 10); the model is then queried at s_{k+1} (lines 12-13) for the input Jacobian
-beta^P_a, and the action solves eq. (30). For the quadratic reward (41) that is eq. (42),
+memory M^P (line 10) and the critic learns from it (per step for the LLR critic); the model is then
+queried at s_{k+1} (lines 12-13) for the input Jacobian beta^P_a, and the action solves eq. (30).
+For the quadratic reward (41) that is eq. (42),
 
     a = 1/2 gamma P^-1 (dV/ds(s_{k+1}) beta^P_a)^T,
 
-followed by exploration and saturation, eq. (31). The model is queried at action 0, since the action
-is what is being chosen; beta^P_a is the local slope of the next state in the action there.
+followed by exploration and saturation, eq. (31). dV/ds is theta^T dphi/ds (eq. (34)) for the
+RBF critic and the local slope beta^C_s of eq. (33) for the LLR critic. The model is queried at
+action 0, since the action is what is being chosen; beta^P_a is the local slope of the next state
+in the action there.
 
-Per trial: the critic is updated once at the end of the trial from the whole trajectory, eqs.
+Per trial: the LSTD critic is updated once at the end of the trial from the whole trajectory, eqs.
 (36)-(39) (Section VI-A.4: "updated at the end of every trial").
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from vgbp_jax.agents.base import Agent, Transition, explore
-from vgbp_jax.approx import llr, lstd, rbf
-from vgbp_jax.envs.base import wrap_periodic
+from vgbp_jax.agents.components import make_critic, process_model
+from vgbp_jax.approx import llr
 
 
 class VGBPState(NamedTuple):
-    critic: lstd.LSTDState
+    critic: Any  # lstd.LSTDState or components.LLRCriticState
     model: llr.LLRMemory
     last_action: jax.Array  # a_k, for querying the model around the current operating point
 
@@ -42,42 +45,28 @@ def greedy_action(
 
 
 def make(static: dict[str, Any], env) -> Agent:
-    """Build the VGBP-LSTD agent for ``env`` from the static settings (shapes and rules)."""
-    d, n_a = env.state_dim, env.action_dim
-    counts = static["critic.rbf.counts"]
-    p = math.prod(counts)
-    n_mem, k_nn = static["model.memory"], static["model.neighbours"]
-    rule, solver = static["model.replace"], static["critic.solver"]
+    """Build the VGBP agent (``vgbp-lstd`` or ``vgbp-llr``) for ``env`` from the static settings."""
+    n_a = env.action_dim
     query_action = static["model.query_action"]
-    state_periodic = jnp.asarray(env.periodic())
-    model_periodic = env.periodic() + (False,) * n_a  # the action is not an angle
-
-    def grid(hp):
-        c = hp["critic"]["rbf"]
-        return rbf.make_grid(counts, c["low"], c["high"], env.periodic(), c["low"].dtype)
+    critic, model = make_critic(static, env), process_model(static, env)
 
     def init(key, hp):
         del key
-        dtype = hp["gamma"].dtype
         return VGBPState(
-            critic=lstd.init(p, hp["critic"]["a0"], solver, dtype),
-            model=llr.init(n_mem, d + n_a, d, dtype),
-            last_action=jnp.zeros(n_a, dtype),
+            critic=critic.init(hp),
+            model=model.init(hp),
+            last_action=jnp.zeros(n_a, hp["gamma"].dtype),
         )
 
-    def model_jacobian(state: VGBPState, s, hp):
-        """beta^P_a = d s_{k+1} / d a from the LLR fit of eq. (32), queried at (s, a_q) with a_q = 0
-        or a_q = a_k (``model.query_action``)."""
-        m = hp["model"]
+    def action(state: VGBPState, s, dv_ds, hp):
+        """Eq. (42) with beta^P_a queried at (s, a_q), a_q = 0 or a_k (``model.query_action``)."""
         a_q = state.last_action if query_action == "previous" else jnp.zeros(n_a, s.dtype)
-        q = jnp.concatenate([s, a_q])
-        beta = llr.query(state.model, q, m["scaling"], k_nn, m["ridge"], model_periodic)
-        return beta[:, d : d + n_a]
+        beta_a = model.input_jacobian(state.model, s, a_q, hp)
+        env_p = hp["env"]
+        return greedy_action(dv_ds, beta_a, hp["gamma"], env_p.p, env_p.a_max)
 
     def greedy(state: VGBPState, s, hp):
-        dv_ds = rbf.value_gradient(state.critic.theta, grid(hp), s)  # eq. (34)
-        env_p = hp["env"]
-        return greedy_action(dv_ds, model_jacobian(state, s, hp), hp["gamma"], env_p.p, env_p.a_max)
+        return action(state, s, critic.gradient(state.critic, s, hp), hp)
 
     def draw(key, hp):
         """One step's random numbers: z ~ N(0, I) for exploration, u ~ U[0, 1) for the memory."""
@@ -86,36 +75,21 @@ def make(static: dict[str, Any], env) -> Agent:
         return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}
 
     def act(state: VGBPState, s, noise, k, hp):
-        a = greedy(state, s, hp)
+        dv_ds, critic_state = critic.at(state.critic, s, hp)
+        state = state._replace(critic=critic_state)
         x = hp["explore"]
-        return explore(a, noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # eq. (31)
+        a = explore(
+            action(state, s, dv_ds, hp), noise["z"], k, x["sigma"], x["every"], hp["env"].a_max
+        )
+        return a, state  # eq. (31)
 
     def observe(state: VGBPState, tr: Transition, noise, hp):
-        """Algorithm 1 line 10: insert (s_k, a_k | s_{k+1} - s_k) into M^P.
-
-        The model predicts the state *difference*, wrapped, so a transition across +-pi is a small
-        step, not a 2 pi jump."""
-        m = hp["model"]
-        x = jnp.concatenate([tr.s, tr.a])
-        y = wrap_periodic(tr.s_next - tr.s, state_periodic)
-        model = llr.insert(
-            state.model, x, y, m["scaling"], model_periodic, rule, noise["u"], tr.mask > 0
-        )
-        return state._replace(model=model, last_action=tr.a)
+        """Algorithm 1 line 10 (the model sample) and the critic's per-step learning."""
+        critic_state, _ = critic.observe(state.critic, tr, noise["u"], hp)
+        mem = model.insert(state.model, tr, noise["u"], hp)
+        return VGBPState(critic_state, mem, tr.a)
 
     def end_of_trial(state: VGBPState, traj: Transition, hp):
-        """Eqs. (36)-(39) over the trial, then theta = A^-1 b (the per-trial critic update)."""
-        g = grid(hp)
-        feats = jax.vmap(lambda s: rbf.features(g, s))
-        e, dmat, eb = lstd.trial_statistics(
-            feats(traj.s),
-            feats(traj.s_next),
-            traj.r,
-            traj.mask,
-            hp["gamma"],
-            hp["critic"]["lambda"],
-            1.0 - traj.terminal,
-        )
-        return state._replace(critic=lstd.update(state.critic, e, dmat, eb, solver))
+        return state._replace(critic=critic.end_of_trial(state.critic, traj, hp))
 
-    return Agent("vgbp-lstd", init, draw, act, observe, end_of_trial, greedy)
+    return Agent(static["algorithm"], init, draw, act, observe, end_of_trial, greedy)

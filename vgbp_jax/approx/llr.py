@@ -190,6 +190,23 @@ def insert_slot(
     return jnp.where(mem.count < n_slots, mem.count, victim).astype(jnp.int32)
 
 
+def write(
+    mem: LLRMemory,
+    slot: Int[Array, ""],
+    x: Float[Array, " n"],
+    y: Float[Array, " m"],
+    enabled: Bool[Array, ""] | bool = True,
+) -> LLRMemory:
+    """Store (x | y) in ``slot``; ``enabled`` False leaves the memory unchanged (masked steps)."""
+    keep = jnp.asarray(enabled)
+    return LLRMemory(
+        mem.x.at[:, slot].set(jnp.where(keep, x, mem.x[:, slot])),
+        mem.y.at[:, slot].set(jnp.where(keep, y, mem.y[:, slot])),
+        mem.valid.at[slot].set(mem.valid[slot] | keep),
+        mem.count + keep.astype(jnp.int32),
+    )
+
+
 def insert(
     mem: LLRMemory,
     x: Float[Array, " n"],
@@ -200,13 +217,7 @@ def insert(
     u: Float[Array, ""] | float = 0.0,
     enabled: Bool[Array, ""] | bool = True,
 ) -> LLRMemory:
-    """Store (x | y); ``enabled`` False leaves the memory unchanged (masked steps). ``u`` is a
-    uniform draw in [0, 1) for the ``random`` replacement rule."""
+    """Store (x | y) in the slot ``insert_slot`` picks; ``enabled`` False leaves the memory
+    unchanged (masked steps). ``u`` is a uniform draw in [0, 1) for the ``random`` rule."""
     slot = insert_slot(mem, x, w, periodic, rule, jnp.asarray(u, x.dtype))
-    keep = jnp.asarray(enabled)
-    return LLRMemory(
-        mem.x.at[:, slot].set(jnp.where(keep, x, mem.x[:, slot])),
-        mem.y.at[:, slot].set(jnp.where(keep, y, mem.y[:, slot])),
-        mem.valid.at[slot].set(mem.valid[slot] | keep),
-        mem.count + keep.astype(jnp.int32),
-    )
+    return write(mem, slot, x, y, enabled)

@@ -67,7 +67,11 @@ class Environment(Protocol):
 
     def default_params(self) -> Any: ...
 
-    def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, EnvState]: ...
+    def reset(
+        self, key: jax.Array, params: Any, trial: jax.Array | int = 0
+    ) -> tuple[jax.Array, EnvState]:
+        """The start state of trial number ``trial`` (0-based)."""
+        ...
 
     def step(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: Any

@@ -81,6 +81,12 @@ class Pendulum:
     state_dim = 2
     action_dim = 1
     params_type = PendulumParams
+    state_names = ("theta", "theta_dot")
+    state_units = ("rad", "rad/s")
+    action_names = ("u",)
+    action_units = ("V",)
+    # The domain of policy maps (Fig. 2(b, d, f)): the critic's RBF grid.
+    map_bounds = ((-math.pi, math.pi), (-25.0, 25.0))
 
     def default_params(self) -> PendulumParams:
         return PendulumParams()
@@ -89,8 +95,10 @@ class Pendulum:
         """Which state components are angles (wrapped to [-pi, pi))."""
         return (True, False)
 
-    def reset(self, key: jax.Array, params: PendulumParams) -> tuple[jax.Array, EnvState]:
-        del key  # the pendulum always starts hanging down at rest
+    def reset(
+        self, key: jax.Array, params: PendulumParams, trial: jax.Array | int = 0
+    ) -> tuple[jax.Array, EnvState]:
+        del key, trial  # the pendulum always starts hanging down at rest
         s0 = jnp.asarray(params.s0, dtype=jnp.result_type(float))
         s = s0.at[0].set(wrap_angle(s0[0]))
         return s, EnvState(s=s, t=jnp.zeros((), jnp.int32))

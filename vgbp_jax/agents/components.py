@@ -1,0 +1,226 @@
+"""The learning components the model-learning agents share: the LLR process model and the critics.
+
+VGBP and MLAC "differ only in the action selection" (Section VI-A.2), so the process model and the
+critics are written once here and combined by the agents:
+
+- ``ProcessModel``: the LLR model of eq. (32), learning from every transition;
+- ``Critic``: a value function with its state gradient, in two kinds:
+  ``lstd_critic`` (normalised RBFs, LSTD(lambda) once per trial, eqs. (23)-(25), (34)-(39)) and
+  ``llr_critic`` (an LLR memory of (s, V) samples learning by TD(lambda) with a learning rate,
+  eqs. (15)-(17), eq. (33)).
+
+Each component is a bundle of pure functions over its own state pytree, like the agents.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from vgbp_jax.agents import rates
+from vgbp_jax.agents.base import Transition
+from vgbp_jax.approx import llr, lstd, rbf
+from vgbp_jax.envs.base import wrap_periodic
+
+
+class ProcessModel(NamedTuple):
+    """The LLR process model: s_{k+1} - s_k ~ beta^P [s_k; a_k; 1] (eq. (32)), Table II."""
+
+    init: Callable[[Any], llr.LLRMemory]
+    insert: Callable[[llr.LLRMemory, Transition, Any, Any], llr.LLRMemory]
+    input_jacobian: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], jax.Array]
+
+
+def process_model(static: dict[str, Any], env) -> ProcessModel:
+    d, n_a = env.state_dim, env.action_dim
+    n_mem, k_nn, rule = static["model.memory"], static["model.neighbours"], static["model.replace"]
+    state_periodic = jnp.asarray(env.periodic())
+    periodic = env.periodic() + (False,) * n_a  # the action is not an angle
+
+    def init(hp):
+        return llr.init(n_mem, d + n_a, d, hp["gamma"].dtype)
+
+    def insert(mem, tr: Transition, u, hp):
+        """Algorithm 1 line 10: store (s_k, a_k | s_{k+1} - s_k). The model predicts the state
+        *difference*, wrapped, so a transition across +-pi is a small step, not a 2 pi jump."""
+        m = hp["model"]
+        x = jnp.concatenate([tr.s, tr.a])
+        y = wrap_periodic(tr.s_next - tr.s, state_periodic)
+        return llr.insert(mem, x, y, m["scaling"], periodic, rule, u, tr.mask > 0)
+
+    def input_jacobian(mem, s, a, hp):
+        """beta^P_a = d s_{k+1} / d a (eq. (32)) of the local fit around (s, a), d x n_a."""
+        m = hp["model"]
+        beta = llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
+        return beta[:, d : d + n_a]
+
+    return ProcessModel(init, insert, input_jacobian)
+
+
+class Critic(NamedTuple):
+    """A state-value function V(s) and what it learns from.
+
+    - ``init(hp) -> state``
+    - ``at(state, s, hp) -> (dV/ds, state)``: the gradient at the state the agent acts in; the state
+      may cache what the next ``observe`` needs about s (so it is not looked up twice)
+    - ``gradient(state, s, hp) -> dV/ds``: the same without the cache (greedy-policy evaluations)
+    - ``observe(state, transition, u, hp) -> (state, dV/ds(s_{k+1}))``: per-step learning, with
+      the gradient at the next state under the parameters before this step's update (``u`` is a
+      uniform draw for a random memory-replacement rule)
+    - ``end_of_trial(state, trajectory, hp) -> state``: per-trial learning
+    - ``value(state, s, hp) -> V(s)``
+    """
+
+    init: Callable
+    at: Callable
+    gradient: Callable
+    observe: Callable
+    end_of_trial: Callable
+    value: Callable
+
+
+def lstd_critic(static: dict[str, Any], env) -> Critic:
+    """V = theta^T phi(s) over a normalised RBF grid (eqs. (23)-(25)), theta from LSTD(lambda)
+    at the end of every trial (eqs. (36)-(39); Section VI-A.4)."""
+    counts = static["critic.rbf.counts"]
+    p = math.prod(counts)
+    solver = static["critic.solver"]
+
+    def grid(hp):
+        c = hp["critic"]["rbf"]
+        return rbf.make_grid(counts, c["low"], c["high"], env.periodic(), c["low"].dtype)
+
+    def init(hp):
+        return lstd.init(p, hp["critic"]["a0"], solver, hp["gamma"].dtype)
+
+    def gradient(state: lstd.LSTDState, s, hp):
+        return rbf.value_gradient(state.theta, grid(hp), s)  # eq. (34)
+
+    def at(state, s, hp):
+        return gradient(state, s, hp), state
+
+    def observe(state, tr: Transition, u, hp):
+        del u
+        return state, gradient(state, tr.s_next, hp)
+
+    def end_of_trial(state: lstd.LSTDState, traj: Transition, hp):
+        """Eqs. (36)-(39) over the trial, then theta = A^-1 b (the per-trial critic update)."""
+        g = grid(hp)
+        feats = jax.vmap(lambda s: rbf.features(g, s))
+        e, dmat, eb = lstd.trial_statistics(
+            feats(traj.s),
+            feats(traj.s_next),
+            traj.r,
+            traj.mask,
+            hp["gamma"],
+            hp["critic"]["lambda"],
+            1.0 - traj.terminal,
+        )
+        return lstd.update(state, e, dmat, eb, solver)
+
+    def value(state, s, hp):
+        return rbf.value(state.theta, grid(hp), s)
+
+    return Critic(init, at, gradient, observe, end_of_trial, value)
+
+
+class LLRCriticState(NamedTuple):
+    """The critic memory M^C of samples (s_i | V_i), eligibility traces over its slots, the
+    learning-rate state, and the lookup of the state last acted in (its value and neighbours)."""
+
+    memory: llr.LLRMemory
+    trace: Float[Array, " N"]
+    opt: Any
+    value: Float[Array, ""]
+    neighbours: jax.Array  # K slot indices of the nearest samples to that state
+    weight: Float[Array, " K"]  # 1 for a valid neighbour, 0 for an empty slot
+
+
+def llr_critic(static: dict[str, Any], env) -> Critic:
+    """The LLR critic of [6] (Section V-B): V(s) = beta^C [s; 1] fitted to the K nearest samples
+    (eq. (33)), so dV/ds = beta^C_s.
+
+    Per step (eqs. (15)-(17) with samples for parameters): the TD error
+    delta = r + gamma V(s_{k+1}) - V(s_k) (eq. (15)); replacing traces over the samples, e <-
+    gamma lambda e, then e_i = 1 for the K neighbours of s_k (eq. (16), with dV(s_k)/dV_i taken
+    as 1 for each neighbour, as in [6]); the stored values move along delta e with the learning rate
+    (eq. (17)); and the visit adds the sample (s_k | V(s_k) + delta) with trace 1 (REFERENCE.md).
+    An empty memory predicts 0: the same optimistic start as LSTD's b_0 = 0, since all rewards are
+    negative. Traces restart each trial.
+    """
+    d = env.state_dim
+    n_mem, k_nn = static["critic.memory"], static["critic.neighbours"]
+    rule, schedule = static["critic.replace"], static["critic.schedule"]
+    sched_steps = static["critic.schedule_steps"]
+    periodic = env.periodic()
+
+    def tx(hp):
+        return rates.transformation(hp["critic"], schedule, sched_steps)
+
+    def lookup(mem: llr.LLRMemory, s, hp):
+        """(V(s), dV/ds, neighbour slots, weights) of the local fit at s."""
+        c = hp["critic"]
+        idx, weight = llr.nearest(mem, s, c["scaling"], k_nn, periodic)
+        beta = llr.fit(llr.offsets(mem.x[:, idx], s, periodic), mem.y[:, idx], weight, c["ridge"])
+        return beta[0, d], beta[0, :d], idx, weight
+
+    def init(hp):
+        dtype = hp["gamma"].dtype
+        mem = llr.init(n_mem, d, 1, dtype)
+        return LLRCriticState(
+            memory=mem,
+            trace=jnp.zeros(n_mem, dtype),
+            opt=tx(hp).init(mem.y),
+            value=jnp.zeros((), dtype),
+            neighbours=jnp.zeros(k_nn, jnp.int32),
+            weight=jnp.zeros(k_nn, dtype),
+        )
+
+    def gradient(state: LLRCriticState, s, hp):
+        return lookup(state.memory, s, hp)[1]
+
+    def at(state: LLRCriticState, s, hp):
+        v, grad, idx, weight = lookup(state.memory, s, hp)
+        return grad, state._replace(value=v, neighbours=idx, weight=weight)
+
+    def observe(state: LLRCriticState, tr: Transition, u, hp):
+        c = hp["critic"]
+        mem = state.memory
+        v_next, grad_next, _, _ = lookup(mem, tr.s_next, hp)
+        # Eq. (15); state.value is V(s_k), looked up when the agent acted in s_k.
+        delta = tr.mask * (tr.r + hp["gamma"] * (1.0 - tr.terminal) * v_next - state.value)
+        # Eq. (16), replacing traces over the samples near s_k.
+        decayed = hp["gamma"] * c["lambda"] * state.trace
+        trace = decayed.at[state.neighbours].max(state.weight)
+        trace = jnp.where(tr.mask > 0, trace, state.trace)
+        # Eq. (17) through the learning-rate transformation.
+        y, opt = rates.ascend(tx(hp), mem.y, delta * trace[None, :], state.opt)
+        mem = mem._replace(y=y)
+        slot = llr.insert_slot(mem, tr.s, c["scaling"], periodic, rule, u)
+        mem = llr.write(mem, slot, tr.s, (state.value + delta)[None], tr.mask > 0)
+        trace = jnp.where(tr.mask > 0, trace.at[slot].set(1.0), trace)
+        return state._replace(memory=mem, trace=trace, opt=opt), grad_next
+
+    def end_of_trial(state: LLRCriticState, traj: Transition, hp):
+        del traj, hp
+        return state._replace(trace=jnp.zeros_like(state.trace))
+
+    def value(state: LLRCriticState, s, hp):
+        return lookup(state.memory, s, hp)[0]
+
+    return Critic(init, at, gradient, observe, end_of_trial, value)
+
+
+CRITICS = {"vgbp-lstd": lstd_critic, "vgbp-llr": llr_critic, "mlac": llr_critic}
+
+
+def make_critic(static: dict[str, Any], env) -> Critic:
+    return CRITICS[static["algorithm"]](static, env)
+
+
+__all__ = ["Critic", "ProcessModel", "llr_critic", "lstd_critic", "make_critic", "process_model"]

@@ -1,0 +1,122 @@
+"""Model Learning Actor-Critic, MLAC (Section III-B; Grondman et al. [6]), with LLR actor, critic
+and process model (Table II).
+
+The critic and the process model are VGBP-LLR's (agents/components.py); the difference is the
+action: MLAC learns an explicit actor, an LLR memory M^A of samples (s_i | a_i) whose local fit is
+the policy pi(s) (eq. (22)). Per step, after the critic's update, the policy gradient of eq. (19),
+
+    d rho / d vartheta ~ dV/ds(s_{k+1}) beta^P_a(s_k, a_k) d pi(s_k) / d vartheta,
+
+moves the stored actions of the K nearest actor samples to s_k by alpha_a times
+g = dV/ds beta^P_a (eq. (18), with d pi / d a_i taken as 1 for each neighbour as in [6]), clipped
+to the action bounds, and the visit adds the sample (s_k | sat(pi(s_k) + alpha_a g)) (REFERENCE.md).
+The actor has no eligibility trace (Table II: lambda = 0). Exploration is VGBP's, eq. (31).
+
+Choices the paper leaves open: dV/ds is the critic's slope at the observed next state, and
+beta^P_a comes from the model queried at the applied (s_k, a_k) after this step's sample went in;
+eq. (19) is followed as written, without the reward's own action term.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from vgbp_jax.agents import rates
+from vgbp_jax.agents.base import Agent, Transition, explore
+from vgbp_jax.agents.components import LLRCriticState, llr_critic, process_model
+from vgbp_jax.approx import llr
+
+
+class Actor(NamedTuple):
+    memory: llr.LLRMemory  # x: states (d x N), y: actions (n_a x N)
+    opt: Any  # the actor's learning-rate state
+    action: jax.Array  # pi(s) in the state last acted in
+    neighbours: jax.Array  # its K nearest actor samples
+    weight: jax.Array
+
+
+class MLACState(NamedTuple):
+    critic: LLRCriticState
+    actor: Actor
+    model: llr.LLRMemory
+
+
+def make(static: dict[str, Any], env) -> Agent:
+    d, n_a = env.state_dim, env.action_dim
+    n_mem, k_nn = static["actor.memory"], static["actor.neighbours"]
+    rule = static["actor.replace"]
+    periodic = env.periodic()
+    critic, model = llr_critic(static, env), process_model(static, env)
+
+    def tx(hp):
+        return rates.transformation(
+            hp["actor"], static["actor.schedule"], static["actor.schedule_steps"]
+        )
+
+    def policy(mem: llr.LLRMemory, s, hp):
+        """pi(s): the actor's local affine fit at s (eq. (22)), saturated; and its neighbours."""
+        x = hp["actor"]
+        idx, weight = llr.nearest(mem, s, x["scaling"], k_nn, periodic)
+        beta = llr.fit(llr.offsets(mem.x[:, idx], s, periodic), mem.y[:, idx], weight, x["ridge"])
+        a_max = hp["env"].a_max
+        return jnp.clip(beta[:, d], -a_max, a_max), idx, weight
+
+    def init(key, hp):
+        del key
+        dtype = hp["gamma"].dtype
+        mem = llr.init(n_mem, d, n_a, dtype)
+        params = {"memory": mem.y, "new": jnp.zeros(n_a, dtype)}
+        actor = Actor(
+            mem,
+            tx(hp).init(params),
+            jnp.zeros(n_a, dtype),
+            jnp.zeros(k_nn, jnp.int32),
+            jnp.zeros(k_nn, dtype),
+        )
+        return MLACState(critic.init(hp), actor, model.init(hp))
+
+    def greedy(state: MLACState, s, hp):
+        return policy(state.actor.memory, s, hp)[0]
+
+    def draw(key, hp):
+        k_z, k_u = jax.random.split(key)
+        dtype = hp["gamma"].dtype
+        return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}
+
+    def act(state: MLACState, s, noise, k, hp):
+        _, critic_state = critic.at(state.critic, s, hp)  # remembers V(s) for the TD error
+        a, idx, weight = policy(state.actor.memory, s, hp)
+        actor = state.actor._replace(action=a, neighbours=idx, weight=weight)
+        x = hp["explore"]
+        a = explore(a, noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # eq. (31)
+        return a, state._replace(critic=critic_state, actor=actor)
+
+    def observe(state: MLACState, tr: Transition, noise, hp):
+        critic_state, dv_ds = critic.observe(state.critic, tr, noise["u"], hp)
+        mem_p = model.insert(state.model, tr, noise["u"], hp)
+        g = dv_ds @ model.input_jacobian(mem_p, tr.s, tr.a, hp)  # eq. (19)
+        g = tr.mask * g
+        actor = state.actor
+        mem = actor.memory
+        a_max = hp["env"].a_max
+        # Eq. (18): the K neighbours of s_k and the new sample move along g.
+        direction = {
+            "memory": jnp.zeros_like(mem.y).at[:, actor.neighbours].add(g[:, None] * actor.weight),
+            "new": g,
+        }
+        params = {"memory": mem.y, "new": actor.action}
+        params, opt = rates.ascend(tx(hp), params, direction, actor.opt)
+        mem = mem._replace(y=jnp.clip(params["memory"], -a_max, a_max))
+        new = jnp.clip(params["new"], -a_max, a_max)
+        mem = llr.insert(
+            mem, tr.s, new, hp["actor"]["scaling"], periodic, rule, noise["u"], tr.mask > 0
+        )
+        return MLACState(critic_state, actor._replace(memory=mem, opt=opt), mem_p)
+
+    def end_of_trial(state: MLACState, traj: Transition, hp):
+        return state._replace(critic=critic.end_of_trial(state.critic, traj, hp))
+
+    return Agent("mlac", init, draw, act, observe, end_of_trial, greedy)
