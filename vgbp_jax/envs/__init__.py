@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 from vgbp_jax.envs.base import Environment, EnvState, wrap_angle
+from vgbp_jax.envs.manipulator import Manipulator, ManipulatorParams
 from vgbp_jax.envs.pendulum import Pendulum, PendulumParams
 
-REGISTRY: dict[str, type] = {"pendulum": Pendulum}
+REGISTRY: dict[str, type] = {"pendulum": Pendulum, "manipulator": Manipulator}
 
 
 def make(name: str) -> tuple[Environment, Any]:
@@ -25,6 +26,8 @@ __all__ = [
     "REGISTRY",
     "EnvState",
     "Environment",
+    "Manipulator",
+    "ManipulatorParams",
     "Pendulum",
     "PendulumParams",
     "make",
