@@ -104,6 +104,13 @@ def _env_settings(name: str) -> dict[str, Setting]:
         "p": POSITIVE,  # eq. (42) divides by P
         "substeps": dict(lo=1, hi=1000),
         "steps": dict(lo=1, hi=100_000),
+        "torque_constant": POSITIVE,
+        "com": NONNEGATIVE,
+        "viscous": NONNEGATIVE,
+        "coulomb": NONNEGATIVE,
+        "coulomb_speed": POSITIVE,  # a divisor in the smooth Coulomb term
+        "angle_limit": POSITIVE,
+        "penalty": NONNEGATIVE,
     }
     out = {}
     for f in dataclasses.fields(ENVS[name].params_type):
@@ -144,7 +151,9 @@ def _rbf_settings() -> dict[str, Setting]:
     }
 
 
-def _llr_settings(prefix: str, memory: int, neighbours: int, scaling: list[float]):
+def _llr_settings(
+    prefix: str, memory: int, neighbours: int, scaling: list[float], ridge=1e-6, replace="fifo"
+):
     """A fixed-size LLR memory, eqs. (20)-(22): N, K, diag(W), ridge and replacement rule."""
     return {
         f"{prefix}.memory": Setting("int", memory, static=True, lo=1, hi=10_000_000, doc="N"),
@@ -152,8 +161,8 @@ def _llr_settings(prefix: str, memory: int, neighbours: int, scaling: list[float
             "int", neighbours, static=True, lo=1, hi=10_000_000, doc="K"
         ),
         f"{prefix}.scaling": Setting("float[]", scaling, **NONNEGATIVE, doc="diag(W)"),
-        f"{prefix}.ridge": Setting("float", 1e-6, **POSITIVE),
-        f"{prefix}.replace": Setting("str", "fifo", static=True, choices=REPLACEMENT_RULES),
+        f"{prefix}.ridge": Setting("float", ridge, **POSITIVE),
+        f"{prefix}.replace": Setting("str", replace, static=True, choices=REPLACEMENT_RULES),
     }
 
 
@@ -177,7 +186,7 @@ def _llr_critic() -> dict[str, Setting]:
     return {
         "critic.lambda": Setting("float", 0.65, lo=0.0, hi=1.0, doc="trace decay"),
         **_rate_settings("critic", 0.1),
-        **_llr_settings("critic", 2000, 20, [1.0, 0.1]),
+        **_llr_settings("critic", 2000, 20, [1.0, 0.1], 3e-2, "nearest"),
     }
 
 
@@ -198,7 +207,7 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
         return {
             **_llr_critic(),
             **_rate_settings("actor", 0.04),
-            **_llr_settings("actor", 2000, 9, [1.0, 0.1]),
+            **_llr_settings("actor", 2000, 9, [1.0, 0.1], 1e-6, "nearest"),
             **_model_settings(),
             **_gaussian_exploration(),
         }
@@ -324,10 +333,10 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
         "model.scaling": d + a,
         "critic.scaling": d,
         "actor.scaling": d,
-        "env.q": d,
-        "env.p": a,
-        "env.s0": d,
     }
+    for f in dataclasses.fields(env.params_type):  # vectors keep their default's length
+        if isinstance(f.default, tuple):
+            lengths[f"env.{f.name}"] = len(f.default)
     for key, n in lengths.items():
         if key in cfg and len(cfg[key]) != n:
             raise ConfigError(f"{key}: expected {n} values, got {len(cfg[key])}")

@@ -1,0 +1,114 @@
+"""``vgbp plot`` and what ``vgbp run`` saves for it: the comparison figure (Fig. 2(h)), policy maps
+(Fig. 2(b, d, f)) and greedy trajectories (Fig. 3)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+import matplotlib.image
+import numpy as np
+import pytest
+import xarray as xr
+
+from vgbp_jax import cli
+from vgbp_jax.reference import pendulum as ref_pendulum
+
+RUNS = {
+    "lstd": ["pendulum-vgbp-lstd", "--set", "model.memory=200", "--set", "model.neighbours=10"],
+    "sarsa": ["pendulum-sarsa", "--set", "critic.rbf.counts=[8, 8]"],
+}
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("plot")
+    dirs = {}
+    for key, args in RUNS.items():
+        out = base / key
+        rc, _, err = run_main(
+            ["run", *args, "--seeds", "2", "--trials", "4", "--no-progress", "--out", str(out)]
+        )
+        assert rc == 0, err
+        dirs[key] = out
+    return base, dirs
+
+
+def assert_non_trivial_png(path):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    img = matplotlib.image.imread(path)
+    assert img.shape[0] > 200 and img.shape[1] > 200
+    assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_plot_writes_comparison_maps_and_trajectories(runs):
+    base, dirs = runs
+    out = base / "comparison.png"
+    rc, stdout, err = run_main(["plot", str(dirs["lstd"]), str(dirs["sarsa"]), "--out", str(out)])
+    assert rc == 0, err
+    assert str(out) in stdout
+    assert_non_trivial_png(out)
+    for d in dirs.values():
+        assert_non_trivial_png(d / "policy_map.png")
+        assert_non_trivial_png(d / "trajectory.png")
+
+
+def test_saved_greedy_trajectory_follows_the_dynamics(runs):
+    """The saved trajectory starts hanging down, obeys eq. (40) under the saved actions (NumPy
+    reference simulator), and its return is the sum of eq. (41) along it."""
+    _, dirs = runs
+    params = ref_pendulum.PendulumParams()
+    for d in dirs.values():
+        with xr.open_dataset(d / "results.nc") as ds:
+            states = ds["greedy_states"].values
+            actions = ds["greedy_actions"].values
+            returns = ds["greedy_return"].values
+            policy = ds["policy"].values
+            assert ds["policy"].dims == ("seed", "map_theta", "map_theta_dot", "action")
+        assert states.shape == (2, 101, 2) and actions.shape == (2, 100, 1)
+        np.testing.assert_allclose(states[:, 0], [[-np.pi, 0.0]] * 2, atol=1e-6)
+        assert np.all(np.abs(policy) <= 3.0 + 1e-9) and np.all(np.abs(actions) <= 3.0 + 1e-9)
+        for seed in range(2):
+            total = 0.0
+            for k in range(100):
+                s, a = states[seed, k], actions[seed, k, 0]
+                total += ref_pendulum.pendulum_reward(s, a, params)
+                s_next = ref_pendulum.pendulum_step(s, a, params)
+                np.testing.assert_allclose(states[seed, k + 1], s_next, rtol=1e-3, atol=1e-3)
+            assert returns[seed] == pytest.approx(total, rel=1e-4)
+
+
+def test_sarsa_policy_map_uses_the_action_set(runs):
+    _, dirs = runs
+    with xr.open_dataset(dirs["sarsa"] / "results.nc") as ds:
+        values = np.unique(np.round(ds["policy"].values, 6))
+    assert set(values) <= {-3.0, 0.0, 3.0}
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [["--out", "figure.txt"], ["--out", "missing/dir/figure.png"], ["--seed", "99"]],
+    ids=["bad-suffix", "missing-folder", "unknown-seed"],
+)
+def test_plot_bad_input_exits_2(runs, extra, tmp_path, monkeypatch):
+    _, dirs = runs
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, err = run_main(["plot", str(dirs["lstd"]), *extra])
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith("vgbp: error:")
+    assert stdout == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plot_of_a_folder_without_results_exits_2(tmp_path):
+    rc, _, err = run_main(["plot", str(tmp_path)])
+    assert rc == 2
+    assert "holds no run results" in err
