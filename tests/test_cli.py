@@ -290,8 +290,13 @@ def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_ctrl_c_prints_one_line_exits_130_and_writes_nothing(tmp_path):
-    """SIGINT while the program compiles or runs (the full 20 x 200 run lasts well over 5 s)."""
+@pytest.mark.parametrize(
+    ("name", "status", "message"),
+    [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")],
+)
+def test_a_signal_prints_one_line_and_writes_nothing(tmp_path, name, status, message):
+    """Ctrl-C or SIGTERM while the program compiles or runs (the full 20 x 200 run lasts well
+    over 5 s): one line, the signal's status, no file in --out, and no waiting for the run."""
     import signal
     import time
 
@@ -304,9 +309,9 @@ def test_ctrl_c_prints_one_line_exits_130_and_writes_nothing(tmp_path):
     )
     time.sleep(5.0)  # past the imports, inside compilation or the run
     t0 = time.perf_counter()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, name))
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130
-    assert err.strip() == "vgbp: interrupted; no results written"
+    assert proc.returncode == status
+    assert err.strip() == f"vgbp: {message}; no results written"
     assert not out.exists() or not any(out.iterdir())
     assert time.perf_counter() - t0 < 20  # leaves without finishing the run

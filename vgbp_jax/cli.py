@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -265,6 +266,24 @@ def _usage_error(exc: Exception) -> int:
     return 2
 
 
+class Terminated(Exception):
+    """SIGTERM arrived: stop like Ctrl-C does."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated
+
+
+def _leave(message: str, status: int) -> None:
+    """Print one line and leave at once: a normal exit would wait for the XLA computation still
+    running in its threads. Nothing is half-written: results are written after the run, each file
+    to a temporary name first and renamed into place."""
+    print(f"{PROG}: {message}", file=sys.stderr)
+    sys.stderr.flush()
+    sys.stdout.flush()
+    os._exit(status)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
@@ -273,17 +292,18 @@ def main(argv: list[str] | None = None) -> int:
     host_devices(getattr(args, "devices", 1))
     from vgbp_jax import config  # imports JAX: after the device flag is set
 
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return {"run": cmd_run, "plot": cmd_plot}[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; no results written", file=sys.stderr)
-        sys.stderr.flush()
-        sys.stdout.flush()
-        # Leave at once: a normal exit would wait for the XLA computation still running in its
-        # threads. Nothing is half-written (results are written after the run, each atomically).
-        os._exit(130)
+        _leave("interrupted; no results written", 130)
+    except Terminated:
+        _leave("terminated; no results written", 128 + signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 1  # not reached
 
 
 if __name__ == "__main__":
