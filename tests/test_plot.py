@@ -68,9 +68,9 @@ def test_saved_greedy_trajectory_follows_the_dynamics(runs):
     params = ref_pendulum.PendulumParams()
     for d in dirs.values():
         with xr.open_dataset(d / "results.nc") as ds:
-            states = ds["greedy_states"].values
-            actions = ds["greedy_actions"].values
-            returns = ds["greedy_return"].values
+            states = ds["greedy_states"].isel(start=0).values
+            actions = ds["greedy_actions"].isel(start=0).values
+            returns = ds["greedy_return"].isel(start=0).values
             policy = ds["policy"].values
             assert ds["policy"].dims == ("seed", "map_theta", "map_theta_dot", "action")
         assert states.shape == (2, 101, 2) and actions.shape == (2, 100, 1)

@@ -209,6 +209,7 @@ def cmd_run(args) -> int:
         compile_seconds=res.compile_seconds,
         run_seconds=res.run_seconds,
         steps=steps,
+        terminated=res.terminated,
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
@@ -222,9 +223,12 @@ def cmd_run(args) -> int:
     conv = summary["convergence_trial"]
     lo, hi = summary["final_return_ci95"] if summary["seeds"] > 1 else (None, None)
     ci = f" (95% CI {lo:.0f} .. {hi:.0f})" if lo is not None else ""
+    terminal = (
+        f"terminal fraction {summary['terminal_fraction']:.3f}; " if res.terminated.any() else ""
+    )
     print(
         f"{cfg['experiment']}: {summary['seeds']} seeds x {trials} trials; "
-        f"final return {summary['final_return_mean']:.1f}{ci}; "
+        f"final return {summary['final_return_mean']:.1f}{ci}; {terminal}"
         f"convergence trial {conv}; compile {res.compile_seconds:.1f} s, run "
         f"{res.run_seconds:.1f} s, {summary['seed_steps_per_second']:,.0f} seed-steps/s; "
         f"wrote {out}"

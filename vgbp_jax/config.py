@@ -208,6 +208,9 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
             **_llr_critic(),
             **_rate_settings("actor", 0.04),
             **_llr_settings("actor", 2000, 9, [1.0, 0.1], 1e-6, "nearest"),
+            "actor.gradient_at": Setting(
+                "str", "observed", static=True, choices=("observed", "predicted")
+            ),
             **_model_settings(),
             **_gaussian_exploration(),
         }

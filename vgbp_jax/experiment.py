@@ -37,7 +37,8 @@ def run_keys(seeds) -> jax.Array:
 def make_trial(env, agent: Agent, steps: int) -> Callable:
     """One trial of one run: reset, ``steps`` interactions, the agent's end-of-trial update.
 
-    Returns (agent_state, return), the return being the undiscounted sum of rewards of the trial.
+    Returns (agent_state, (return, terminated)): the undiscounted sum of rewards of the trial and
+    whether it ended early in a terminal state.
     """
 
     def trial(agent_state, key, index, hp):
@@ -69,7 +70,7 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
         carry = (agent_state, env_state, obs, action, alive)
         (agent_state, *_), traj = jax.lax.scan(step, carry, xs)
         agent_state = agent.end_of_trial(agent_state, traj, hp)
-        return agent_state, jnp.sum(traj.r)
+        return agent_state, (jnp.sum(traj.r), jnp.max(traj.terminal * traj.mask) > 0)
 
     return trial
 
@@ -81,7 +82,8 @@ class Program:
     static: dict[str, Any]
     env: Any
     agent: Agent
-    fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], final agent states)
+    fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], terminated[R, trials],
+    #               final agent states)
     sharding: Any = None  # how the run axis of the inputs is laid out over devices, if several
 
     def place(self, tree):
@@ -120,13 +122,13 @@ def build(
 
         def body(state, xs):
             i, keys = xs
-            state, ret = trial(state, keys, i, hp)
+            state, out = trial(state, keys, i, hp)
             if on_trial is not None:
                 jax.debug.callback(on_trial, i)
-            return state, ret
+            return state, out
 
-        state, returns = jax.lax.scan(body, state, (jnp.arange(trials), trial_keys))
-        return returns.T, state
+        state, (returns, terminated) = jax.lax.scan(body, state, (jnp.arange(trials), trial_keys))
+        return returns.T, terminated.T, state
 
     sharding = None
     if devices > 1:
@@ -138,37 +140,48 @@ def build(
 
 
 class Evaluation(NamedTuple):
-    """The learned greedy policies of a run, for policy maps and trajectories (Fig. 2, Fig. 3).
+    """The learned greedy policies of a run, for policy maps and trajectories (Fig. 2, 3, 6).
 
     ``policy``: the greedy action over a grid of the first two state components (only for
     environments with a two-dimensional state); ``states``/``actions``/``rewards``: a trial of the
-    greedy policy (no exploration, no learning) from the first trial's start state."""
+    greedy policy (no exploration, no learning) from each of the environment's start states (the
+    pendulum has one, the manipulator four), inert after a terminal state."""
 
     policy: np.ndarray | None  # (runs, n0, n1, action_dim)
     grid: tuple[np.ndarray, np.ndarray] | None
-    states: np.ndarray  # (runs, steps + 1, state_dim)
-    actions: np.ndarray  # (runs, steps, action_dim)
-    rewards: np.ndarray  # (runs, steps)
+    states: np.ndarray  # (runs, starts, steps + 1, state_dim)
+    actions: np.ndarray  # (runs, starts, steps, action_dim)
+    rewards: np.ndarray  # (runs, starts, steps)
 
 
 POLICY_GRID = 61  # points per axis of a policy map
 
 
 def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
-    """Greedy policy map and greedy trajectory of every run's agent ``state``."""
+    """Greedy policy map and greedy trajectories of every run's agent ``state``."""
     env, agent, steps = prog.env, prog.agent, prog.steps
+    starts = getattr(env, "start_states", 1)
+    key = jax.random.PRNGKey(0)  # the systems are deterministic
 
-    def rollout(agent_state, hp):
+    def rollout(agent_state, hp, start):
         env_p = hp["env"]
-        obs, env_state = env.reset(jax.random.PRNGKey(0), env_p, 0)
+        obs, env_state = env.reset(key, env_p, start)
 
         def step(carry, _):
-            obs, env_state = carry
+            obs, env_state, alive = carry
             a = jnp.clip(agent.greedy(agent_state, obs, hp), -env_p.a_max, env_p.a_max)
-            obs_next, env_state, r, _, _ = env.step(jax.random.PRNGKey(0), env_state, a, env_p)
-            return (obs_next, env_state), (obs_next, a, r)
+            obs_next, env_state_next, r, _, info = env.step(key, env_state, a, env_p)
+            terminal = info.get("terminal", jnp.zeros((), bool))
+            # after a terminal state the trial is over: hold the state, no reward
+            obs_next = jnp.where(alive, obs_next, obs)
+            env_state = jax.tree.map(
+                lambda new, old: jnp.where(alive, new, old), env_state_next, env_state
+            )
+            out = (obs_next, jnp.where(alive, a, 0.0), jnp.where(alive, r, 0.0))
+            return (obs_next, env_state, alive & ~terminal), out
 
-        _, (s, a, r) = jax.lax.scan(step, (obs, env_state), None, length=steps)
+        carry = (obs, env_state, jnp.ones((), bool))
+        _, (s, a, r) = jax.lax.scan(step, carry, None, length=steps)
         return jnp.concatenate([obs[None], s]), a, r
 
     bounds = getattr(env, "map_bounds", None)
@@ -183,7 +196,8 @@ def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
         return acts.reshape(POLICY_GRID, POLICY_GRID, -1)
 
     def fn(state, hp):
-        s, a, r = jax.vmap(rollout)(state, hp)
+        each_start = jax.vmap(rollout, in_axes=(None, None, 0))
+        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None))(state, hp, jnp.arange(starts))
         pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
         return pol, s, a, r
 
@@ -228,6 +242,7 @@ def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
 @dataclasses.dataclass
 class RunResult:
     returns: np.ndarray  # (seeds, trials)
+    terminated: np.ndarray  # (seeds, trials): the trial ended early, in a terminal state
     seeds: np.ndarray
     final_state: Any  # the agents' states after the last trial: NumPy, leading seed axis
     hp: Any  # the traced hyperparameters of each seed (NumPy, leading seed axis)
@@ -265,12 +280,13 @@ def run(
     if on_compiled is not None:
         on_compiled()
     t1 = time.perf_counter()
-    returns, state = compiled(seed_arr, hp)
+    returns, terminated, state = compiled(seed_arr, hp)
     wait(returns)
     returns = np.asarray(returns)[: len(seeds)]
+    terminated = np.asarray(terminated)[: len(seeds)]
     t2 = time.perf_counter()
     # The final agent states on the host, without the padding runs: a plain pytree of NumPy arrays
     # whatever devices the run used.
     state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
     hp = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], hp)
-    return RunResult(returns, seeds, state, hp, t1 - t0, t2 - t1, prog)
+    return RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog)

@@ -119,7 +119,7 @@ def policy_map(ds, seed: int | None = None, path: Path | None = None) -> plt.Fig
     fig, ax = plt.subplots(figsize=(5.5, 4.2), layout="constrained")
     mesh = ax.pcolormesh(ds[x0], ds[x1], pol.T, cmap="RdBu_r", shading="nearest")
     fig.colorbar(mesh, ax=ax, label=f"action [{ds['policy'].attrs.get('units', '')}]")
-    traj = ds["greedy_states"].sel(seed=seed)
+    traj = ds["greedy_states"].sel(seed=seed).isel(start=0)
     ax.plot(traj.isel(state=0), traj.isel(state=1), "k.", ms=2, label="greedy trajectory")
     ax.set_xlabel(f"{x0.removeprefix('map_')} [{ds[x0].attrs.get('units', '')}]")
     ax.set_ylabel(f"{x1.removeprefix('map_')} [{ds[x1].attrs.get('units', '')}]")
@@ -131,26 +131,31 @@ def policy_map(ds, seed: int | None = None, path: Path | None = None) -> plt.Fig
 
 
 def trajectory(ds, seed: int | None = None, path: Path | None = None) -> plt.Figure:
-    """A trial of one seed's final greedy policy: each state component and action against time
-    (Fig. 3)."""
+    """Trials of one seed's final greedy policy, one line per start state: every state component
+    and action against time (Fig. 3 for the pendulum, Fig. 6 for the manipulator's corners)."""
     seed = int(ds.seed[0]) if seed is None else seed
     states, actions = ds["greedy_states"].sel(seed=seed), ds["greedy_actions"].sel(seed=seed)
     n_s, n_a = states.sizes["state"], actions.sizes["action"]
-    fig, axes = plt.subplots(n_s + n_a, 1, figsize=(6, 1.6 * (n_s + n_a) + 0.6), sharex=True)
+    fig, axes = plt.subplots(n_s + n_a, 1, figsize=(6, 1.5 * (n_s + n_a) + 0.6), sharex=True)
     units = states.attrs.get("units", "").split(", ")
     a_units = actions.attrs.get("units", "").split(", ")
+    for start in ds["start"].values:
+        label = f"start {start}" if ds.sizes["start"] > 1 else None
+        for i, ax in enumerate(axes[:n_s]):
+            ax.plot(ds["time"], states.sel(start=start).isel(state=i), lw=1.2, label=label)
+        for j, ax in enumerate(axes[n_s:]):
+            acts = actions.sel(start=start).isel(action=j)
+            ax.step(ds["step_time"], acts, where="post", lw=1.2)
     for i, ax in enumerate(axes[:n_s]):
-        ax.plot(ds["time"], states.isel(state=i), color="tab:blue", lw=1.2)
-        unit = units[i] if i < len(units) else ""
-        ax.set_ylabel(f"{ds.state[i].values!s} [{unit}]")
+        ax.set_ylabel(f"{ds.state[i].values!s} [{units[i] if i < len(units) else ''}]")
     for j, ax in enumerate(axes[n_s:]):
-        ax.step(ds["step_time"], actions.isel(action=j), where="post", color="tab:red", lw=1.2)
-        unit = a_units[j] if j < len(a_units) else ""
-        ax.set_ylabel(f"{ds.action[j].values!s} [{unit}]")
+        ax.set_ylabel(f"{ds.action[j].values!s} [{a_units[j] if j < len(a_units) else ''}]")
     for ax in axes:
         ax.grid(alpha=0.3)
+    if ds.sizes["start"] > 1:
+        axes[0].legend(fontsize=7, ncol=ds.sizes["start"])
     axes[-1].set_xlabel("time [s]")
-    ret = float(ds["greedy_return"].sel(seed=seed))
+    ret = float(ds["greedy_return"].sel(seed=seed).mean())
     fig.suptitle(
         f"{ds.attrs.get('experiment', '')}: greedy policy of seed {seed}, return {ret:.0f}",
         fontsize=10,

@@ -114,17 +114,20 @@ def _add_evaluation(ds: xr.Dataset, ev: Any, env: Any, dt: float) -> None:
     units = getattr(env, "state_units", ("",) * d)
     a_names = getattr(env, "action_names", tuple(f"a{i}" for i in range(n_a)))
     a_units = getattr(env, "action_units", ("",) * n_a)
-    steps = ev.actions.shape[1]
+    steps = ev.actions.shape[2]
     ds.coords["state"] = list(names)
     ds.coords["action"] = list(a_names)
+    ds.coords["start"] = np.arange(ev.states.shape[1], dtype=np.int32)
     ds.coords["time"] = np.arange(steps + 1) * dt
     ds.coords["step_time"] = ("step", np.arange(steps) * dt)
-    ds["greedy_states"] = (("seed", "time", "state"), np.asarray(ev.states, np.float64))
-    ds["greedy_actions"] = (("seed", "step", "action"), np.asarray(ev.actions, np.float64))
-    ds["greedy_return"] = ("seed", np.asarray(ev.rewards, np.float64).sum(axis=1))
+    dims = ("seed", "start")
+    ds["greedy_states"] = ((*dims, "time", "state"), np.asarray(ev.states, np.float64))
+    ds["greedy_actions"] = ((*dims, "step", "action"), np.asarray(ev.actions, np.float64))
+    ds["greedy_return"] = (dims, np.asarray(ev.rewards, np.float64).sum(axis=-1))
     ds["greedy_states"].attrs.update(long_name="greedy trajectory", units=", ".join(units))
     ds["greedy_actions"].attrs.update(long_name="greedy actions", units=", ".join(a_units))
     ds["greedy_return"].attrs.update(long_name="return of the final greedy policy")
+    ds["start"].attrs.update(long_name="start state (trial number modulo the number of starts)")
     ds["time"].attrs.update(units="s")
     if ev.policy is not None:
         x0, x1 = (f"map_{n}" for n in names[:2])
@@ -164,8 +167,10 @@ def summarize(
     compile_seconds: float,
     run_seconds: float,
     steps: int,
+    terminated: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Every key of DESIGN.md's ``summary.json``."""
+    """Every key of DESIGN.md's ``summary.json``, and ``terminal_fraction``: the fraction of the
+    trials in the last 20% that ended early in a terminal state (0 for the pendulum)."""
     returns = np.asarray(returns, float)
     n_seeds, n_trials = returns.shape
     mean, lo, hi = mean_ci95(returns, axis=0)
@@ -195,7 +200,17 @@ def summarize(
         "seed_steps_per_second": float(n_seeds * n_trials * steps / run_seconds),
         "config": cfg,
         "versions": versions(),
+        "terminal_fraction": terminal_fraction(terminated),
     }
+
+
+def terminal_fraction(terminated: np.ndarray | None) -> float:
+    """The fraction of (seed, trial) pairs in the last 20% of the trials that ended early."""
+    if terminated is None:
+        return 0.0
+    terminated = np.asarray(terminated, bool)
+    window = max(1, int(0.2 * terminated.shape[1] + 0.5))
+    return float(terminated[:, -window:].mean())
 
 
 def atomic_write(path: Path, write) -> None:

@@ -34,6 +34,7 @@ class ProcessModel(NamedTuple):
     init: Callable[[Any], llr.LLRMemory]
     insert: Callable[[llr.LLRMemory, Transition, Any, Any], llr.LLRMemory]
     input_jacobian: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], jax.Array]
+    predict: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
 
 
 def process_model(static: dict[str, Any], env) -> ProcessModel:
@@ -59,7 +60,13 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
         beta = llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
         return beta[:, d : d + n_a]
 
-    return ProcessModel(init, insert, input_jacobian)
+    def predict(mem, s, a, hp):
+        """(s_{k+1} predicted by eq. (32) at (s, a), beta^P_a there)."""
+        m = hp["model"]
+        beta = llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
+        return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d : d + n_a]
+
+    return ProcessModel(init, insert, input_jacobian, predict)
 
 
 class Critic(NamedTuple):

@@ -48,6 +48,7 @@ def make(static: dict[str, Any], env) -> Agent:
     d, n_a = env.state_dim, env.action_dim
     n_mem, k_nn = static["actor.memory"], static["actor.neighbours"]
     rule = static["actor.replace"]
+    gradient_at = static["actor.gradient_at"]
     periodic = env.periodic()
     critic, model = llr_critic(static, env), process_model(static, env)
 
@@ -97,7 +98,12 @@ def make(static: dict[str, Any], env) -> Agent:
     def observe(state: MLACState, tr: Transition, noise, hp):
         critic_state, dv_ds = critic.observe(state.critic, tr, noise["u"], hp)
         mem_p = model.insert(state.model, tr, noise["u"], hp)
-        g = dv_ds @ model.input_jacobian(mem_p, tr.s, tr.a, hp)  # eq. (19)
+        if gradient_at == "predicted":  # at s' = f(s_k, pi(s_k)) as in [6]
+            s_pred, beta_a = model.predict(mem_p, tr.s, state.actor.action, hp)
+            dv_ds = critic.gradient(critic_state, s_pred, hp)
+        else:
+            beta_a = model.input_jacobian(mem_p, tr.s, tr.a, hp)
+        g = dv_ds @ beta_a  # eq. (19)
         g = tr.mask * g
         actor = state.actor
         mem = actor.memory

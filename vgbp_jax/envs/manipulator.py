@@ -165,6 +165,11 @@ class Manipulator:
     state_dim = 4
     action_dim = 2
     params_type = ManipulatorParams
+    state_names = ("psi1", "psi1_dot", "psi2", "psi2_dot")
+    state_units = ("rad", "rad/s", "rad", "rad/s")
+    action_names = ("tau1", "tau2")
+    action_units = ("N m", "N m")
+    start_states = 4  # trials cycle through the four corners (reset's ``trial`` % 4)
 
     def default_params(self) -> ManipulatorParams:
         return ManipulatorParams()
