@@ -66,3 +66,30 @@ def test_greedy_trajectories_stop_at_a_terminal_state():
     assert ds["greedy_states"].dims == ("seed", "start", "time", "state")
     assert list(ds["state"].values) == ["psi1", "psi1_dot", "psi2", "psi2_dot"]
     assert "policy" not in ds  # no map for a four-dimensional state
+
+
+def test_terminal_init_gives_known_terminal_states_a_low_value():
+    """``critic.terminal_init``: V starts near -penalty just outside the range, near 0 inside."""
+    import jax
+    import jax.numpy as jnp
+
+    from vgbp_jax import agents, envs
+
+    for solver in ("woodbury", "solve"):
+        cfg = config.load(
+            "manipulator-vgbp-lstd", {"critic.terminal_init": True, "critic.solver": solver}
+        )
+        static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+        env, _ = envs.make("manipulator")
+        agent = agents.make(static, env)
+        hp = config.traced_part(cfg)
+        hp["env"] = config.env_params(cfg)
+        hp = jax.tree.map(jnp.asarray, hp)
+        critic = agents.components.lstd_critic(static, env)
+        state = agent.init(jax.random.PRNGKey(0), hp)
+        edge = critic.value(state.critic, jnp.asarray([1.21, 0.0, 0.0, 0.0]), hp)
+        centre = critic.value(state.critic, jnp.asarray([0.0, 0.0, 0.0, 0.0]), hp)
+        assert float(edge) < -0.3 * cfg["env.penalty"], solver
+        assert abs(float(centre)) < 0.01 * cfg["env.penalty"], solver
+    with np.testing.assert_raises(config.ConfigError):
+        config.load("pendulum-vgbp-lstd", {"critic.terminal_init": True})

@@ -186,7 +186,7 @@ def _llr_critic() -> dict[str, Setting]:
     return {
         "critic.lambda": Setting("float", 0.65, lo=0.0, hi=1.0, doc="trace decay"),
         **_rate_settings("critic", 0.1),
-        **_llr_settings("critic", 2000, 20, [1.0, 0.1], 3e-2, "nearest"),
+        **_llr_settings("critic", 2000, 20, [1.0, 0.1], 1e-2, "nearest"),
     }
 
 
@@ -197,6 +197,9 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
             "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
             "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
             "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
+            "critic.terminal_init": Setting(
+                "bool", False, static=True, doc="start with a low value at known terminal states"
+            ),
             **_rbf_settings(),
             **_model_settings(),
             **_gaussian_exploration(),
@@ -353,6 +356,8 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
                 raise ConfigError(f"actions[{i}]: {u} lies outside [-env.a_max, env.a_max]")
     if "critic.rbf.counts" in cfg:
         _check_rbf(cfg, env)
+    if cfg.get("critic.terminal_init") and not hasattr(env, "terminal_projection"):
+        raise ConfigError(f"critic.terminal_init: {env.name} has no terminal states")
     for prefix in ("model", "critic", "actor"):
         n, k = cfg.get(f"{prefix}.memory"), cfg.get(f"{prefix}.neighbours")
         if n is not None and k > n:

@@ -93,17 +93,32 @@ class Critic(NamedTuple):
 
 def lstd_critic(static: dict[str, Any], env) -> Critic:
     """V = theta^T phi(s) over a normalised RBF grid (eqs. (23)-(25)), theta from LSTD(lambda)
-    at the end of every trial (eqs. (36)-(39); Section VI-A.4)."""
+    at the end of every trial (eqs. (36)-(39); Section VI-A.4).
+
+    ``critic.terminal_init`` (Sections VI-B and VIII: "giving the known terminal states a very low
+    initial value"): the critic starts as if it had seen, once, a terminal transition from every
+    RBF centre on the edge of the operating range, moved just past it, with the terminal reward
+    -penalty and no successor: A_0 += Phi_T^T Phi_T, b_0 += Phi_T^T r_T. The optimistic value 0
+    stays everywhere else.
+    """
     counts = static["critic.rbf.counts"]
     p = math.prod(counts)
     solver = static["critic.solver"]
+    terminal_init = static.get("critic.terminal_init", False)
 
     def grid(hp):
         c = hp["critic"]["rbf"]
         return rbf.make_grid(counts, c["low"], c["high"], env.periodic(), c["low"].dtype)
 
     def init(hp):
-        return lstd.init(p, hp["critic"]["a0"], solver, hp["gamma"].dtype)
+        state = lstd.init(p, hp["critic"]["a0"], solver, hp["gamma"].dtype)
+        if not terminal_init:
+            return state
+        g, env_p = grid(hp), hp["env"]
+        points, known = env.terminal_projection(g.centres, env_p)
+        phi = jax.vmap(lambda s: rbf.features(g, s))(points) * known[:, None]
+        r = jnp.full(points.shape[0], -env_p.penalty, phi.dtype)
+        return lstd.update(state, phi, phi, phi.T @ r, solver)
 
     def gradient(state: lstd.LSTDState, s, hp):
         return rbf.value_gradient(state.theta, grid(hp), s)  # eq. (34)

@@ -158,6 +158,17 @@ def terminal(s: jax.Array, params: ManipulatorParams) -> jax.Array:
     return jnp.any(jnp.abs(jnp.stack([s[0], s[2]])) > params.angle_limit)
 
 
+def terminal_projection(points: jax.Array, params: ManipulatorParams):
+    """Known terminal states for initialising a critic (Section VI-B): every point with a joint
+    angle on or beyond the edge of the operating range, moved just past the edge; and which
+    points those are."""
+    lim = params.angle_limit
+    angles = points[:, jnp.array([0, 2])]
+    at_edge = jnp.abs(angles) >= lim * (1.0 - 1e-6)
+    pushed = jnp.where(at_edge, jnp.sign(angles) * lim * 1.001, angles)
+    return points.at[:, 0].set(pushed[:, 0]).at[:, 2].set(pushed[:, 1]), jnp.any(at_edge, axis=1)
+
+
 class Manipulator:
     """Gymnax-style functional interface: ``reset`` and ``step`` are pure."""
 
@@ -205,3 +216,4 @@ class Manipulator:
     dynamics = staticmethod(dynamics)
     reward = staticmethod(reward)
     terminal = staticmethod(terminal)
+    terminal_projection = staticmethod(terminal_projection)
