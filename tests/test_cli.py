@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 import subprocess
@@ -13,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from clihelp import run_main
 
 from vgbp_jax import cli
 
@@ -143,13 +142,6 @@ def test_console_script_bad_input(args, tmp_path):
     assert_one_error_line(proc.stderr)
     assert proc.stdout == ""
     assert not out.exists()
-
-
-def run_main(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 RUN_ARGS = ["run", NAME, "--seeds", "2", "--trials", "3", *TINY, "--no-progress"]

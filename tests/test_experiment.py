@@ -75,12 +75,34 @@ def test_progress_callback_fires_once_per_trial():
     calls, compiled = [], []
     cfg = config.load("pendulum-vgbp-lstd", {**TINY, "trials": 3, "seeds": 2})
     res = experiment.run(
-        cfg, on_trial=lambda i: calls.append(int(i)), on_compiled=lambda: compiled.append(1)
+        cfg,
+        on_trial=lambda done, total: calls.append((int(done), int(total))),
+        on_compiled=lambda: compiled.append(1),
     )
     jax.effects_barrier()
-    assert sorted(calls) == [0, 1, 2]
+    assert sorted(calls) == [(1, 3), (2, 3), (3, 3)]
     assert compiled == [1]
     assert res.returns.shape == (2, 3)
+
+
+def test_progress_counts_every_micro_batch():
+    """Micro-batches run one after another: the callback counts their trials together."""
+    calls = []
+    cfg = config.load("pendulum-vgbp-lstd", {**TINY, "trials": 2, "seeds": 4, "micro_batch": 2})
+    experiment.run(cfg, on_trial=lambda done, total: calls.append((int(done), int(total))))
+    jax.effects_barrier()
+    assert sorted(calls) == [(1, 4), (2, 4), (3, 4), (4, 4)]
+
+
+def test_a_seed_gives_the_same_numbers_alone_in_a_batch_and_on_two_devices():
+    """DESIGN.md: the same seed gives the same numbers alone, in a batch of 20 or on several
+    devices. Bitwise, thanks to the fixed micro-batch (experiment.build)."""
+    base = {**TINY, "trials": 4}
+    alone = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 1, "seed": 13}))
+    batch = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 20, "devices": 2}))
+    np.testing.assert_array_equal(alone.returns[0], batch.returns[13])
+    one = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 20, "devices": 1}))
+    np.testing.assert_array_equal(one.returns, batch.returns)
 
 
 def test_vgbp_lstd_learns_a_swing_up():
@@ -100,15 +122,13 @@ def test_vgbp_lstd_learns_a_swing_up():
 
 
 def test_two_devices_run_the_same_seeds_as_one(batch):
-    """The run axis split over two host devices (3 seeds: padded to 4, the pad dropped). Each
-    device's batch is smaller, so rounding differs as for a seed alone (see above): trial 1 is
-    equal to rounding, trial 2 close."""
+    """The run axis split over two host devices (3 seeds: padded to two micro-batches, the pad
+    dropped): the same numbers, bitwise."""
     assert experiment.available_devices() >= 2
     two = run(devices=2)
     assert two.returns.shape == batch.returns.shape
     np.testing.assert_array_equal(two.seeds, batch.seeds)
-    np.testing.assert_allclose(two.returns[:, 0], batch.returns[:, 0], rtol=1e-6)
-    np.testing.assert_allclose(two.returns[:, 1], batch.returns[:, 1], rtol=1e-2)
+    np.testing.assert_array_equal(two.returns, batch.returns)
     assert jax.tree.leaves(two.final_state)[0].shape[0] == 3
 
 

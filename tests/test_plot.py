@@ -3,28 +3,18 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
-
 import matplotlib.image
 import numpy as np
 import pytest
 import xarray as xr
+from clihelp import run_main
 
-from vgbp_jax import cli
 from vgbp_jax.reference import pendulum as ref_pendulum
 
 RUNS = {
     "lstd": ["pendulum-vgbp-lstd", "--set", "model.memory=200", "--set", "model.neighbours=10"],
     "sarsa": ["pendulum-sarsa", "--set", "critic.rbf.counts=[8, 8]"],
 }
-
-
-def run_main(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,9 @@
 
     vgbp run EXPERIMENT [--seeds N] [--seed S] [--trials T] [--out DIR] [--set KEY=VALUE ...]
                         [--devices D] [--x64] [--no-progress] [--no-cache] [--force]
+    vgbp sweep SWEEP [--out DIR] [--devices D] [--memory-gb G] [--x64] [--no-progress] [--force]
     vgbp plot DIR [DIR ...] [--out FILE] [--seed S]
+    vgbp bench [--quick] [--json FILE] [--plot FILE] [--experiments NAME ...] [--devices D]
 
 Bad input exits with status 2 and one line on stderr, before anything is compiled or written.
 """
@@ -15,6 +17,8 @@ import os
 import signal
 import sys
 from pathlib import Path
+
+import numpy as np
 
 PROG = "vgbp"
 
@@ -44,7 +48,29 @@ def _int_at_least(lowest: int):
 
 
 _positive_int = _int_at_least(1)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 _nonnegative_int = _int_at_least(0)
+
+
+def add_devices_argument(parser: argparse.ArgumentParser, what: str = "seeds") -> None:
+    parser.add_argument(
+        "--devices",
+        type=_nonnegative_int,
+        default=0,
+        metavar="D",
+        help=f"devices that share the {what}; on a CPU, D host devices (default 0: one per core)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,13 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a setting by its dotted key, e.g. --set critic.lambda=0.5 (repeatable)",
     )
-    run.add_argument(
-        "--devices",
-        type=_nonnegative_int,
-        default=0,
-        metavar="D",
-        help="devices that share the seeds; on a CPU, D host devices (default 0: one per core)",
-    )
+    add_devices_argument(run)
     run.add_argument("--x64", action="store_true", help="compute in float64")
     run.add_argument(
         "--no-cache",
@@ -79,6 +99,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--force", action="store_true", help="overwrite results already in --out")
+    sweep = sub.add_parser("sweep", help="run a grid of experiments, as few programs as possible")
+    sweep.add_argument("sweep", help="name of a sweep file in sweeps/ (without .toml) or a path")
+    sweep.add_argument("--out", type=Path, help="output directory (default runs/SWEEP)")
+    add_devices_argument(sweep, "runs")
+    sweep.add_argument(
+        "--memory-gb",
+        type=_positive_float,
+        help="memory budget of one chunk of runs (default: the sweep's memory_gb, else 4)",
+    )
+    sweep.add_argument("--x64", action="store_true", help="compute in float64")
+    sweep.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sweep.add_argument("--force", action="store_true", help="redo a finished or different sweep")
+    from vgbp_jax import bench
+
+    bench.add_arguments(
+        sub.add_parser(
+            "bench", help="time every experiment, the NumPy reference, batch scaling and the cache"
+        )
+    )
     plot = sub.add_parser(
         "plot", help="compare runs (Fig. 2(h)); policy map and trajectory of each run"
     )
@@ -121,6 +161,89 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from vgbp_jax import sweep as sweeps
+
+    spec = sweeps.load(args.sweep, devices=args.devices, memory_gb=args.memory_gb)
+    out = args.out or Path("runs") / spec.name
+    sweeps.check_out(out, spec, args.force)
+    _setup_jax(args)
+    from tqdm import tqdm
+
+    bar = None
+
+    def plan(total: int) -> None:
+        nonlocal bar
+        if not args.no_progress and total:
+            bar = tqdm(
+                total=total,
+                unit="trial",
+                desc=spec.name,
+                file=sys.stderr,
+                dynamic_ncols=True,
+                mininterval=0.1 if sys.stderr.isatty() else 5.0,
+            )
+
+    trials = spec.points[0].cfg["trials"]
+    base = 0  # chunk-trials of the chunks finished so far
+
+    def on_trial(done, total) -> None:  # max(): with several devices each device reports
+        if bar is not None:
+            bar.update(max(0, base + int(done) * trials // int(total) - bar.n))
+
+    def on_chunk(done: int, total: int, computed: bool) -> None:
+        nonlocal base
+        base += trials if computed else 0
+        if bar is not None:
+            bar.update(max(0, base - bar.n))
+            bar.set_postfix_str(f"points {done}/{total}")
+
+    sweeps.prepare_out(out, spec, args.force)
+    try:
+        res = sweeps.run(
+            spec,
+            out,
+            on_trial=None if args.no_progress else on_trial,
+            on_chunk=on_chunk,
+            plan=plan,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    if not np.isfinite(res.returns).all():
+        p, s, t = np.argwhere(~np.isfinite(res.returns))[0]
+        print(
+            f"{PROG}: error: {spec.name}: non-finite return at point {p}, seed {s}, trial "
+            f"{t + 1}; no index written",
+            file=sys.stderr,
+        )
+        return 1
+    index = sweeps.write(spec, res, out)
+    print(
+        f"{spec.name}: {len(spec.points)} points x {spec.seeds} seeds in {index['programs']} "
+        f"program(s); compile {res.compile_seconds:.1f} s, run {res.run_seconds:.1f} s, "
+        f"{res.seed_steps_per_second:,.0f} seed-steps/s; {res.computed_chunks} chunk(s) "
+        f"computed, {res.reused_chunks} reused; wrote {out}"
+    )
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from vgbp_jax import bench
+
+    return bench.main(args)
+
+
+def _setup_jax(args) -> None:
+    """Float64 and the persistent compilation cache, as the flags ask."""
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    if not (args.no_cache or os.environ.get("VGBP_NO_CACHE")):
+        enable_compilation_cache()
+
+
 def _draw(draw, ds, seed, path) -> None:
     draw(ds, seed, path)
 
@@ -147,14 +270,7 @@ def cmd_run(args) -> int:
     out = args.out or Path("runs") / cfg["experiment"]
     _check_out(out, args.force)
 
-    import jax
-
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
-    if not (args.no_cache or os.environ.get("VGBP_NO_CACHE")):
-        enable_compilation_cache()
-
-    import numpy as np
+    _setup_jax(args)
     from tqdm import tqdm
 
     from vgbp_jax import experiment, plots, results
@@ -177,13 +293,16 @@ def cmd_run(args) -> int:
             mininterval=0.1 if sys.stderr.isatty() else 5.0,  # a log gets a line every 5 s
         )
 
+    def on_trial(done, total) -> None:
+        # max(): with several devices every device reports each trial
+        if bar.total != int(total):  # micro-batches run one after another: more trials to do
+            bar.total = int(total)
+        bar.update(max(0, int(done) - bar.n))
+
     try:
         res = experiment.run(
             cfg,
-            # max(): with several devices every device reports each trial
-            on_trial=None
-            if args.no_progress
-            else (lambda i: bar.update(max(0, int(i) + 1 - bar.n))),
+            on_trial=None if args.no_progress else on_trial,
             on_compiled=None if args.no_progress else start_bar,
         )
     finally:
@@ -298,7 +417,8 @@ def main(argv: list[str] | None = None) -> int:
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return {"run": cmd_run, "plot": cmd_plot}[args.command](args)
+        commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}
+        return commands[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
     except KeyboardInterrupt:

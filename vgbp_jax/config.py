@@ -200,6 +200,9 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
             "critic.terminal_init": Setting(
                 "bool", False, static=True, doc="start with a low value at known terminal states"
             ),
+            "critic.terminal_weight": Setting(
+                "float", 1.0, **POSITIVE, doc="visits the terminal-state prior is worth"
+            ),
             **_rbf_settings(),
             **_model_settings(),
             **_gaussian_exploration(),
@@ -239,6 +242,14 @@ def schema(env_name: str = "pendulum", algorithm: str = "vgbp-lstd") -> dict[str
         "trials": Setting("int", 200, static=True, lo=1, hi=1_000_000),
         "devices": Setting(
             "int", 1, static=True, lo=0, hi=4096, doc="devices sharing the seeds (0: all)"
+        ),
+        "micro_batch": Setting(
+            "int",
+            10,
+            static=True,
+            lo=0,
+            hi=1_000_000,
+            doc="runs computed together (0: all of a device's runs; results then depend on it)",
         ),
         "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
         "env.name": Setting("str", "pendulum", static=True, choices=tuple(ENVS)),

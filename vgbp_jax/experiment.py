@@ -13,6 +13,7 @@ rounding only: XLA's batched linear algebra rounds differently for different bat
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from collections.abc import Callable
@@ -83,12 +84,12 @@ class Program:
     env: Any
     agent: Agent
     fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], terminated[R, trials],
-    #               final agent states)
-    sharding: Any = None  # how the run axis of the inputs is laid out over devices, if several
+    #               final agent states), for the runs of one device
+    devices: tuple = ()  # the devices that share the runs (empty: the default device)
 
     def place(self, tree):
-        """Put inputs where the program expects them (split over the devices, if several)."""
-        return tree if self.sharding is None else jax.device_put(tree, self.sharding)
+        """Put inputs on the program's first device (the default device if none was chosen)."""
+        return tree if not self.devices else jax.device_put(tree, self.devices[0])
 
     @property
     def trials(self) -> int:
@@ -100,21 +101,35 @@ class Program:
 
 
 def build(
-    static: dict[str, Any], on_trial: Callable[[Any], None] | None = None, devices: int = 1
+    static: dict[str, Any],
+    on_trial: Callable[[Any, Any], None] | None = None,
+    devices: int = 1,
 ) -> Program:
-    """Build the jitted program for ``static`` settings. ``on_trial(i)`` is called on the host after
-    each trial (for progress); ``None`` compiles the program without any callback.
+    """Build the jitted program for ``static`` settings. ``on_trial(done, total)`` is called on the
+    host after each trial with the trials done and to do on that device (for progress); ``None``
+    compiles the program without any callback.
 
-    With ``devices`` > 1 the run axis is split over that many devices with ``shard_map``: every
-    device runs the same program on its share of the runs, and no collective is needed since runs
-    are independent. The number of runs must then be a multiple of ``devices`` (``run`` pads).
+    Runs are computed in micro-batches of ``static["micro_batch"]`` runs (0: all of a device's
+    runs at once), one after another with ``lax.map``. XLA:CPU rounds some short reductions
+    differently for different batch shapes, and a learning run amplifies rounding; with a fixed
+    micro-batch every run is computed by the same code whatever else runs beside it, so a seed
+    gives the same numbers alone, in a batch of 20, in a sweep or on several devices (measured
+    bitwise; see the README). The number of runs must be a multiple of the micro-batch and the
+    devices (``run_batch`` pads).
+
+    With ``devices`` > 1 the run axis is split into that many equal shares and each device runs
+    the same single-device program on its share (``run_batch``); runs are independent, so no
+    collective is needed. (A ``shard_map`` over a device mesh computes the same, but XLA:CPU
+    compiles its two-partition program with different rounding, so results would depend on the
+    device count; measured.)
     """
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
     trials, steps = static["trials"], static["env.steps"]
+    micro = static.get("micro_batch", 0)
     trial = jax.vmap(make_trial(env, agent, steps), in_axes=(0, 0, None, 0))
 
-    def program(seeds, hp):
+    def batch(seeds, hp, group, groups):
         keys = run_keys(seeds)
         k_init, k_trials = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
         state = jax.vmap(agent.init)(k_init, hp)
@@ -124,19 +139,26 @@ def build(
             i, keys = xs
             state, out = trial(state, keys, i, hp)
             if on_trial is not None:
-                jax.debug.callback(on_trial, i)
+                jax.debug.callback(on_trial, group * trials + i + 1, groups * trials)
             return state, out
 
         state, (returns, terminated) = jax.lax.scan(body, state, (jnp.arange(trials), trial_keys))
         return returns.T, terminated.T, state
 
-    sharding = None
-    if devices > 1:
-        mesh = jax.make_mesh((devices,), ("run",), devices=jax.devices()[:devices])
-        spec = jax.sharding.PartitionSpec("run")
-        program = jax.shard_map(program, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-        sharding = jax.sharding.NamedSharding(mesh, spec)
-    return Program(static, env, agent, jax.jit(program), sharding)
+    def program(seeds, hp):
+        n = seeds.shape[0]
+        if not micro or n <= micro:
+            return batch(seeds, hp, 0, 1)
+        groups = n // micro
+        split = lambda x: x.reshape((groups, micro, *x.shape[1:]))  # noqa: E731
+        out = jax.lax.map(
+            lambda xs: batch(xs[0], xs[1], xs[2], groups),
+            (split(seeds), jax.tree.map(split, hp), jnp.arange(groups)),
+        )
+        return jax.tree.map(lambda x: x.reshape((n, *x.shape[2:])), out)
+
+    chosen = tuple(jax.devices()[:devices]) if devices > 1 else ()
+    return Program(static, env, agent, jax.jit(program), chosen)
 
 
 class Evaluation(NamedTuple):
@@ -227,7 +249,10 @@ def resolve_devices(cfg: dict[str, Any]) -> int:
         raise config.ConfigError(
             f"devices: {want} requested but only {available_devices()} available"
         )
-    return max(1, min(want, cfg["seeds"]))
+    if cfg["devices"]:
+        return want
+    micro = cfg.get("micro_batch", 0) or 1  # auto: no more devices than there are micro-batches
+    return max(1, min(want, -(-cfg["seeds"] // micro)))
 
 
 def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
@@ -255,6 +280,24 @@ class RunResult:
         return self.returns.size * self.program.steps / self.run_seconds
 
 
+def _take(tree, rows: slice):
+    return jax.tree.map(lambda x: x[rows], tree)
+
+
+def _compile_each(prog: Program, parts: list) -> list:
+    """One executable per device share, compiled concurrently (XLA compiles outside the GIL), so
+    several devices cost about the compile time of one."""
+    if len(parts) == 1:
+        return [prog.fn.lower(*parts[0]).compile()]
+    with concurrent.futures.ThreadPoolExecutor(len(parts)) as pool:
+        return list(pool.map(lambda part: prog.fn.lower(*part).compile(), parts))
+
+
+def stack_hp(trees: list[dict]) -> dict:
+    """Concatenate batched hyperparameter trees along the run axis (points of a sweep)."""
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *trees)
+
+
 def run(
     cfg: dict[str, Any],
     on_trial: Callable[[Any], None] | None = None,
@@ -269,24 +312,59 @@ def run(
     static = dict(config.static_part(cfg))
     static = {k: list(v) if isinstance(v, tuple) else v for k, v in static.items()}
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
-    devices = resolve_devices(cfg)
-    prog = build(static, on_trial, devices)
-    # Pad the run axis to a multiple of the device count with copies of the last seed; their
-    # results are dropped. Each run depends on its own key only, so padding changes nothing else.
-    padded = np.concatenate([seeds, np.full((-len(seeds)) % devices, seeds[-1])])
-    seed_arr, hp = prog.place((padded.astype(np.uint32), batch_hp(cfg, len(padded))))
+    prog = build(static, on_trial, resolve_devices(cfg))
+    return run_batch(prog, seeds, batch_hp(cfg, len(seeds)), on_compiled)[0]
+
+
+def run_batch(
+    prog: Program,
+    seeds: np.ndarray,
+    hp: dict,
+    on_compiled: Callable[[], None] | None = None,
+    compiled: Any = None,
+    pad_to: int | None = None,
+) -> tuple[RunResult, Any]:
+    """Run ``prog`` on a batch of runs: seed indices (R,) and hyperparameters with a leading run
+    axis of R. Returns the result and the compiled executable, which a later call with the same
+    shapes can pass back as ``compiled`` to skip compiling.
+
+    The run axis is padded with copies of the last run to ``pad_to`` runs (a sweep's chunk size,
+    so that every chunk has one shape) and to a multiple of the device count times the
+    micro-batch; the copies' results are dropped. Each run depends on its own key and settings
+    only, so padding changes nothing else.
+    """
+    n = len(seeds)
+    devices = max(len(prog.devices), 1)
+    total = max(n, pad_to or 0)
+    total += (-total) % (devices * max(prog.static.get("micro_batch", 0), 1))
+    extra = total - n
+    if extra:
+        seeds = np.concatenate([seeds, np.full(extra, seeds[-1])])
+        hp = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], extra, axis=0)]), hp)
+    seeds = np.asarray(seeds).astype(np.uint32)
+    share = total // devices
+    parts = [_take((seeds, hp), slice(i * share, (i + 1) * share)) for i in range(devices)]
+    if prog.devices:
+        parts = [jax.device_put(part, d) for part, d in zip(parts, prog.devices, strict=True)]
     t0 = time.perf_counter()
-    compiled = prog.fn.lower(seed_arr, hp).compile()
+    if compiled is None:
+        compiled = _compile_each(prog, parts)
     if on_compiled is not None:
         on_compiled()
     t1 = time.perf_counter()
-    returns, terminated, state = compiled(seed_arr, hp)
-    wait(returns)
-    returns = np.asarray(returns)[: len(seeds)]
-    terminated = np.asarray(terminated)[: len(seeds)]
+    outs = [exe(*part) for exe, part in zip(compiled, parts, strict=True)]  # all dispatched
+    for out in outs:
+        wait(out[0])
+    returns = np.concatenate([np.asarray(o[0]) for o in outs])[:n]
+    terminated = np.concatenate([np.asarray(o[1]) for o in outs])[:n]
     t2 = time.perf_counter()
     # The final agent states on the host, without the padding runs: a plain pytree of NumPy arrays
     # whatever devices the run used.
-    state = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], state)
-    hp = jax.tree.map(lambda x: np.asarray(x)[: len(seeds)], hp)
-    return RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog)
+    state = jax.tree.map(
+        lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *[o[2] for o in outs]
+    )
+    hp = jax.tree.map(lambda x: np.asarray(x)[:n], hp)
+    result = RunResult(
+        returns, terminated, np.asarray(seeds[:n]), state, hp, t1 - t0, t2 - t1, prog
+    )
+    return result, compiled

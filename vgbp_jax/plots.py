@@ -4,6 +4,7 @@ comparison of several runs (Fig. 2(h)), a policy map (Fig. 2(b, d, f)) and a gre
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -169,3 +170,47 @@ def _save(fig: plt.Figure, path: Path | None) -> plt.Figure:
         fig.savefig(path, dpi=120)
         plt.close(fig)
     return fig
+
+
+def sensitivity(
+    axes: dict[str, list], entries: list[dict], summaries: list[dict], path: Path | None = None
+) -> plt.Figure:
+    """Final return (with the 95% CI of each point) and convergence trial against each sweep axis:
+    one dot per point, the line through the mean over the points with that value."""
+    keys = list(axes)
+    fig, grid = plt.subplots(
+        2, len(keys), figsize=(3.6 * len(keys) + 0.8, 6), squeeze=False, layout="constrained"
+    )
+    for col, key in enumerate(keys):
+        labels = [json.dumps(v) if isinstance(v, list) else v for v in axes[key]]
+        numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in labels)
+        pos = {str(v): (float(v) if numeric else i) for i, v in enumerate(labels)}
+        for row, measure in enumerate(("final_return_mean", "convergence_trial")):
+            ax = grid[row][col]
+            xs, ys, lo, hi = [], [], [], []
+            for e, s in zip(entries, summaries, strict=True):
+                v = e["overrides"][key]
+                x = pos[str(json.dumps(v) if isinstance(v, list) else v)]
+                y = s[measure]
+                xs.append(x)
+                ys.append(np.nan if y is None else float(y))
+                ci = s["final_return_ci95"] if measure == "final_return_mean" else [None, None]
+                lo.append(np.nan if ci[0] is None else ys[-1] - ci[0])
+                hi.append(np.nan if ci[1] is None else ci[1] - ys[-1])
+            xs, ys = np.array(xs), np.array(ys)
+            err = np.array([lo, hi]) if measure == "final_return_mean" else None
+            ax.errorbar(xs, ys, yerr=err, fmt="o", ms=3, alpha=0.6, lw=0.8, capsize=2)
+            order = sorted(set(xs))
+            means = [
+                np.nanmean(ys[xs == x]) if np.any(np.isfinite(ys[xs == x])) else np.nan
+                for x in order
+            ]
+            ax.plot(order, means, "-", color="tab:red", lw=1.5, label="mean over points")
+            if not numeric:
+                ax.set_xticks(range(len(labels)), [str(v) for v in labels], rotation=30)
+            ax.set_xlabel(key)
+            ax.set_ylabel("final return (last 10%), 95% CI" if row == 0 else "convergence trial")
+            ax.grid(alpha=0.3)
+    grid[0][0].legend(fontsize=8)
+    fig.suptitle("sensitivity: one dot per sweep point", fontsize=10)
+    return _save(fig, path)

@@ -98,8 +98,9 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
     ``critic.terminal_init`` (Sections VI-B and VIII: "giving the known terminal states a very low
     initial value"): the critic starts as if it had seen, once, a terminal transition from every
     RBF centre on the edge of the operating range, moved just past it, with the terminal reward
-    -penalty and no successor: A_0 += Phi_T^T Phi_T, b_0 += Phi_T^T r_T. The optimistic value 0
-    stays everywhere else.
+    -penalty and no successor: A_0 += w Phi_T^T Phi_T, b_0 += w Phi_T^T r_T, with w =
+    ``critic.terminal_weight`` (the number of such visits the prior is worth). The optimistic
+    value 0 stays everywhere else.
     """
     counts = static["critic.rbf.counts"]
     p = math.prod(counts)
@@ -117,6 +118,7 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
         g, env_p = grid(hp), hp["env"]
         points, known = env.terminal_projection(g.centres, env_p)
         phi = jax.vmap(lambda s: rbf.features(g, s))(points) * known[:, None]
+        phi = phi * jnp.sqrt(hp["critic"]["terminal_weight"])  # how many visits the prior is worth
         r = jnp.full(points.shape[0], -env_p.penalty, phi.dtype)
         return lstd.update(state, phi, phi, phi.T @ r, solver)
 

@@ -1,0 +1,16 @@
+"""Running the ``vgbp`` command line inside the test process."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+from vgbp_jax import cli
+
+
+def run_main(argv: list[str]) -> tuple[int, str, str]:
+    """``cli.main(argv)`` with its stdout and stderr captured: (status, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
