@@ -198,3 +198,44 @@ def test_two_devices_equal_one_in_a_subprocess(grid_file, tmp_path):
         assert proc.returncode == 0, proc.stderr
     with xr.open_dataset(outs[1] / "results.nc") as a, xr.open_dataset(outs[2] / "results.nc") as b:
         np.testing.assert_array_equal(a["returns"].values, b["returns"].values)
+
+
+LISTED = """
+[sweep]
+experiment = "pendulum-vgbp-lstd"
+seeds = 2
+[sweep.set]
+trials = 2
+"model.memory" = 200
+"model.neighbours" = 10
+[[sweep.points]]
+"critic.rbf.counts" = [8, 8]
+"action.selection" = "grid"
+[[sweep.points]]
+experiment = "pendulum-sarsa"
+"critic.rbf.counts" = [8, 8]
+"""
+
+
+def test_listed_points_with_their_own_base_write_a_table(tmp_path):
+    """``[[sweep.points]]``: cells of a factorial, each with its own base experiment; every
+    point of another static setting is its own program; table.md/.csv and comparison.png."""
+    path = tmp_path / "listed.toml"
+    path.write_text(LISTED)
+    with pytest.raises(config.ConfigError, match="not a setting of algorithm sarsa"):
+        sweeps.load(str(path))  # [sweep.set] applies to every point: Sarsa has no model
+    path.write_text(
+        LISTED.replace('"model.memory" = 200\n"model.neighbours" = 10\n', "").replace(
+            '"action.selection" = "grid"', '"action.selection" = "grid"\n"model.memory" = 200'
+        )
+    )
+    out = tmp_path / "out"
+    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
+    assert rc == 0, err
+    index = json.loads((out / "index.json").read_text())
+    assert index["mode"] == "list" and index["programs"] == 2
+    table = (out / "table.md").read_text().splitlines()
+    assert len(table) == 4 + 2 and "pendulum-sarsa" in table[-1]
+    rows = (out / "table.csv").read_text().splitlines()
+    assert rows[0].startswith("action.selection,") and len(rows) == 3
+    assert (out / "comparison.png").stat().st_size > 5000

@@ -408,6 +408,9 @@ def _leave(message: str, status: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")  # the command line writes figure files; it never needs a display
     try:
         args = build_parser().parse_args(argv)
     except UsageError as exc:

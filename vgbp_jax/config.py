@@ -23,7 +23,7 @@ from vgbp_jax.approx.llr import REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS
 from vgbp_jax.envs import REGISTRY as ENVS
 
-ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "sarsa")
+ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
 RATE_SCHEDULES = ("constant", "polynomial")
 
 
@@ -181,12 +181,61 @@ def _gaussian_exploration() -> dict[str, Setting]:
     }
 
 
+def _timing(default: str) -> dict[str, Setting]:
+    return {
+        "critic.timing": Setting(
+            "str", default, static=True, choices=("trial", "step"), doc="when the critic learns"
+        )
+    }
+
+
+def _vgbp_action() -> dict[str, Setting]:
+    """How VGBP maximises eq. (26) (agents/vgbp.py), and over which actions."""
+    return {
+        "action.selection": Setting(
+            "str", "linearised", static=True, choices=("linearised", "grid"), doc="eq. (30) or (26)"
+        ),
+        "action.set": Setting(
+            "float[]", [], static=True, doc="a discrete action set ([]: [-a, a])"
+        ),
+        "action.grid_points": Setting("int", 61, static=True, lo=2, hi=10_000),
+    }
+
+
+def _lstd_critic() -> dict[str, Setting]:
+    """The RBF critic with LSTD(lambda), eqs. (23)-(25), (36)-(39)."""
+    return {
+        "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
+        "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
+        "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
+        "critic.terminal_init": Setting(
+            "bool", False, static=True, doc="start with a low value at known terminal states"
+        ),
+        "critic.terminal_weight": Setting(
+            "float", 1.0, **POSITIVE, doc="visits the terminal-state prior is worth"
+        ),
+        **_timing("trial"),
+        **_rbf_settings(),
+    }
+
+
 def _llr_critic() -> dict[str, Setting]:
     """The LLR critic of VGBP-LLR and MLAC (Section III-B, eqs. (15)-(17); Table II)."""
     return {
         "critic.lambda": Setting("float", 0.65, lo=0.0, hi=1.0, doc="trace decay"),
         **_rate_settings("critic", 0.1),
         **_llr_settings("critic", 2000, 20, [1.0, 0.1], 1e-2, "nearest"),
+        **_timing("step"),
+    }
+
+
+def _mlac_actor() -> dict[str, Setting]:
+    return {
+        **_rate_settings("actor", 0.04),
+        **_llr_settings("actor", 2000, 9, [1.0, 0.1], 1e-6, "nearest"),
+        "actor.gradient_at": Setting(
+            "str", "observed", static=True, choices=("observed", "predicted")
+        ),
     }
 
 
@@ -194,32 +243,17 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
     """The keys of one algorithm, with the paper's pendulum values as defaults."""
     if algorithm == "vgbp-lstd":  # LSTD(lambda) over a normalised RBF grid, eqs. (36)-(39)
         return {
-            "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
-            "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
-            "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
-            "critic.terminal_init": Setting(
-                "bool", False, static=True, doc="start with a low value at known terminal states"
-            ),
-            "critic.terminal_weight": Setting(
-                "float", 1.0, **POSITIVE, doc="visits the terminal-state prior is worth"
-            ),
-            **_rbf_settings(),
+            **_lstd_critic(),
             **_model_settings(),
             **_gaussian_exploration(),
+            **_vgbp_action(),
         }
     if algorithm == "vgbp-llr":  # Section V-B: the VGBP action with an LLR critic
-        return {**_llr_critic(), **_model_settings(), **_gaussian_exploration()}
+        return {**_llr_critic(), **_model_settings(), **_gaussian_exploration(), **_vgbp_action()}
     if algorithm == "mlac":  # Section III-B, Table II
-        return {
-            **_llr_critic(),
-            **_rate_settings("actor", 0.04),
-            **_llr_settings("actor", 2000, 9, [1.0, 0.1], 1e-6, "nearest"),
-            "actor.gradient_at": Setting(
-                "str", "observed", static=True, choices=("observed", "predicted")
-            ),
-            **_model_settings(),
-            **_gaussian_exploration(),
-        }
+        return {**_llr_critic(), **_mlac_actor(), **_model_settings(), **_gaussian_exploration()}
+    if algorithm == "mlac-lstd":  # MLAC's actor with VGBP-LSTD's critic (Section VII ablation)
+        return {**_lstd_critic(), **_mlac_actor(), **_model_settings(), **_gaussian_exploration()}
     if algorithm == "sarsa":  # Section III-A and VI-A.3, eqs. (10)-(14), (43)
         return {
             "critic.lambda": Setting("float", 0.85, lo=0.0, hi=1.0, doc="trace decay"),
@@ -375,6 +409,15 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
             raise ConfigError(
                 f"{prefix}.neighbours: K = {k} exceeds the memory size {prefix}.memory = {n}"
             )
+    if cfg.get("critic.timing") == "step" and cfg.get("critic.solver") == "solve":
+        raise ConfigError("critic.timing=step needs critic.solver=woodbury (a rank-one update)")
+    if cfg.get("action.set"):
+        if a != 1:
+            raise ConfigError(f"action.set: a discrete set needs a 1-D action; {env.name} has {a}")
+        if any(abs(u) > cfg["env.a_max"] for u in cfg["action.set"]):
+            raise ConfigError("action.set: every action must lie in [-env.a_max, env.a_max]")
+    if cfg.get("action.selection") == "grid" and a > 1 and cfg["action.grid_points"] ** a > 10_000:
+        raise ConfigError("action.grid_points: the grid over every action dimension exceeds 10000")
     if cfg["devices"] > 1 and cfg.get("critic.solver") == "solve":
         # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
         # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's

@@ -8,9 +8,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -182,17 +179,19 @@ def sensitivity(
         2, len(keys), figsize=(3.6 * len(keys) + 0.8, 6), squeeze=False, layout="constrained"
     )
     for col, key in enumerate(keys):
-        labels = [json.dumps(v) if isinstance(v, list) else v for v in axes[key]]
-        numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in labels)
-        pos = {str(v): (float(v) if numeric else i) for i, v in enumerate(labels)}
+
+        def text(v):
+            return json.dumps(v) if isinstance(v, list) else str(v)
+
+        labels = list(dict.fromkeys(text(v) for v in axes[key]))  # unique, in order
+        numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in axes[key])
+        pos = {t: (float(t) if numeric else i) for i, t in enumerate(labels)}
         for row, measure in enumerate(("final_return_mean", "convergence_trial")):
             ax = grid[row][col]
             xs, ys, lo, hi = [], [], [], []
             for e, s in zip(entries, summaries, strict=True):
-                v = e["overrides"][key]
-                x = pos[str(json.dumps(v) if isinstance(v, list) else v)]
+                xs.append(pos[text(e["overrides"].get(key, ""))])
                 y = s[measure]
-                xs.append(x)
                 ys.append(np.nan if y is None else float(y))
                 ci = s["final_return_ci95"] if measure == "final_return_mean" else [None, None]
                 lo.append(np.nan if ci[0] is None else ys[-1] - ci[0])
@@ -207,7 +206,7 @@ def sensitivity(
             ]
             ax.plot(order, means, "-", color="tab:red", lw=1.5, label="mean over points")
             if not numeric:
-                ax.set_xticks(range(len(labels)), [str(v) for v in labels], rotation=30)
+                ax.set_xticks(range(len(labels)), [t or "-" for t in labels], rotation=30)
             ax.set_xlabel(key)
             ax.set_ylabel("final return (last 10%), 95% CI" if row == 0 else "convergence trial")
             ax.grid(alpha=0.3)

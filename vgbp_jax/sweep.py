@@ -12,6 +12,10 @@ A sweep file (``sweeps/NAME.toml``) names a base experiment and the axes to vary
     "critic.lambda" = [0.0, 0.3, 0.6, 0.9]
     "explore.sigma" = [0.5, 1.0, 2.0]
 
+Instead of axes, ``[[sweep.points]]`` tables list the points one by one (``mode = "list"``), each
+with its overrides and optionally its own base ``experiment``: the way to name the valid cells
+of a factorial whose factors do not all combine (the Section VII ablation).
+
 Every point is validated like a ``vgbp run`` before anything is compiled. Points whose static
 settings agree (shapes, rules, the algorithm) share one program: their (point, seed) runs are one
 vmapped run axis, and an axis over a traced setting (gamma, lambda, sigma, A0, ...) costs no
@@ -26,6 +30,7 @@ program is padded to the same number of runs, so a program is compiled once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -42,7 +47,7 @@ import xarray as xr
 from vgbp_jax import config, experiment, results
 from vgbp_jax.config import ConfigError
 
-SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "memory_gb", "title"}
+SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
 DEFAULT_MEMORY_GB = 4.0
 # A run's peak memory in the compiled program, as a multiple of its carried state: the state is
 # held as the scan's carry and its update, and the per-trial trajectory, features and Woodbury
@@ -92,35 +97,51 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
         raise ConfigError(f"sweep: unknown key {sorted(unknown)[0]!r}")
     if "experiment" not in spec:
         raise ConfigError("sweep.experiment: the base experiment is missing")
-    axes = spec.get("axes", {})
-    if not isinstance(axes, dict) or not axes:
-        raise ConfigError("sweep.axes: expected a table of keys with lists of values")
-    for key, values in axes.items():
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"sweep.axes.{key}: expected a non-empty list of values")
-    mode = spec.get("mode", "product")
-    if mode not in ("product", "zip"):
-        raise ConfigError(f"sweep.mode: {mode!r} is not one of product, zip")
-    if mode == "zip" and len({len(v) for v in axes.values()}) > 1:
-        raise ConfigError("sweep.axes: zipped axes must have the same length")
+    if "points" in spec:
+        listed = spec["points"]
+        if (
+            not isinstance(listed, list)
+            or not all(isinstance(t, dict) for t in listed)
+            or not listed
+        ):
+            raise ConfigError("sweep.points: expected [[sweep.points]] tables")
+        keys = sorted({k for t in listed for k in t})
+        axes = {k: [t.get(k, "") for t in listed] for k in keys}
+        mode = "list"
+        combos = [dict(t) for t in listed]
+    else:
+        axes = spec.get("axes", {})
+        if not isinstance(axes, dict) or not axes:
+            raise ConfigError("sweep.axes: expected a table of keys with lists of values")
+        for key, values in axes.items():
+            if not isinstance(values, list) or not values:
+                raise ConfigError(f"sweep.axes.{key}: expected a non-empty list of values")
+        mode = spec.get("mode", "product")
+        if mode not in ("product", "zip"):
+            raise ConfigError(f"sweep.mode: {mode!r} is not one of product, zip")
+        if mode == "zip" and len({len(v) for v in axes.values()}) > 1:
+            raise ConfigError("sweep.axes: zipped axes must have the same length")
+        values = list(axes.values())
+        rows = zip(*values, strict=True) if mode == "zip" else itertools.product(*values)
+        combos = [dict(zip(axes, row, strict=True)) for row in rows]
     fixed = dict(spec.get("set", {}))
     for key in ("seeds", "seed"):
         if key in spec:
             fixed[key] = spec[key]
     if devices is not None:
         fixed["devices"] = devices
-    keys = list(axes)
-    values = list(axes.values())
-    combos = zip(*values, strict=True) if mode == "zip" else itertools.product(*values)
     points = []
-    for i, values in enumerate(combos):
-        overrides = dict(zip(keys, values, strict=True))
+    for i, overrides in enumerate(combos):
+        settings = {k: v for k, v in overrides.items() if k != "experiment"}
+        base = overrides.get("experiment", spec["experiment"])
         try:
-            cfg = config.load(spec["experiment"], {**fixed, **overrides})
+            cfg = config.load(base, {**fixed, **settings})
         except ConfigError as exc:
             where = ", ".join(f"{k}={v}" for k, v in overrides.items())
             raise ConfigError(f"sweep point {i} ({where}): {exc}") from None
         points.append(Point(i, overrides, {**cfg, "experiment": f"{path.stem}/{i:04d}"}))
+    if len({(p.cfg["seeds"], p.cfg["trials"], p.cfg["seed"]) for p in points}) > 1:
+        raise ConfigError("sweep: every point must have the same seeds and trials")
     budget = float(memory_gb or spec.get("memory_gb", DEFAULT_MEMORY_GB))
     if not budget > 0:
         raise ConfigError(f"sweep.memory_gb: must be positive, got {budget}")
@@ -159,11 +180,16 @@ class SweepResult:
     steps: np.ndarray  # steps per trial of each point
     computed_chunks: int
     reused_chunks: int
+    point_seconds: np.ndarray  # each point's share of its program's run time (this invocation)
 
     @property
     def seed_steps_per_second(self) -> float:
         runs = self.returns.shape[1] * self.returns.shape[2]
         return float(np.sum(self.steps * runs) / max(self.run_seconds, 1e-9))
+
+
+def _save_chunk(path: Path, **arrays) -> None:
+    np.savez(path, **arrays)
 
 
 def _chunk_path(out: Path, group: int, chunk: int) -> Path:
@@ -207,6 +233,7 @@ def run(
         plan(todo)
 
     compiled_programs, compile_s, run_s = 0, 0.0, 0.0
+    point_seconds = np.zeros(n_points)
     computed = reused = 0
     done_points = 0
     for g, pts, prog, size, starts in layout:
@@ -215,6 +242,7 @@ def run(
         seed_of = np.tile(seeds, len(pts))
         hp_all = experiment.stack_hp([experiment.batch_hp(p.cfg, n_seeds) for p in pts])
         compiled = None
+        group_s = 0.0
         for c, lo in enumerate(starts):
             hi = min(lo + size, len(point_of))
             path = _chunk_path(out, g, c)
@@ -222,6 +250,9 @@ def run(
             if path.exists():
                 with np.load(path) as f:
                     r, t = f["returns"], f["terminated"]
+                    seconds = float(f["run_seconds"])
+                run_s += seconds  # the chunk's own compute time, from when it ran
+                group_s += seconds
                 reused += 1
             else:
                 hp = jax.tree.map(lambda x: x[lo:hi], hp_all)  # noqa: B023
@@ -233,10 +264,13 @@ def run(
                     compile_s += res.compile_seconds
                 compiled = compiled_now
                 run_s += res.run_seconds
+                group_s += res.run_seconds
                 r, t = res.returns, res.terminated
                 results.atomic_write(
                     path,
-                    lambda f: np.savez(f, returns=r, terminated=t),  # noqa: B023
+                    functools.partial(
+                        _save_chunk, returns=r, terminated=t, run_seconds=res.run_seconds
+                    ),
                 )
                 computed += 1
                 computed_now = True
@@ -247,9 +281,19 @@ def run(
             done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
             if on_chunk is not None:
                 on_chunk(done_points, n_points, not path.exists() or computed_now)
+        for p in pts:
+            point_seconds[p.index] = group_s / len(pts)
     steps = np.array([p.cfg["env.steps"] for p in sweep.points])
     return SweepResult(
-        returns, terminated, compiled_programs, compile_s, run_s, steps, computed, reused
+        returns,
+        terminated,
+        compiled_programs,
+        compile_s,
+        run_s,
+        steps,
+        computed,
+        reused,
+        point_seconds,
     )
 
 
@@ -260,7 +304,6 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
     n_seeds = res.returns.shape[1]
     seeds = np.arange(sweep.points[0].cfg["seed"], sweep.points[0].cfg["seed"] + n_seeds)
     entries, summaries = [], []
-    per_point_seconds = res.run_seconds / max(len(sweep.points), 1)
     for p in sweep.points:
         d = out / "points" / f"{p.index:04d}"
         d.mkdir(parents=True, exist_ok=True)
@@ -270,11 +313,11 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             p.cfg,
             trial_seconds=steps * float(p.cfg["env.dt"]),
             compile_seconds=res.compile_seconds,
-            run_seconds=per_point_seconds,
+            run_seconds=max(float(res.point_seconds[p.index]), 1e-9),
             steps=steps,
             terminated=res.terminated[p.index],
         )
-        summary["run_seconds_note"] = "the sweep's run time shared evenly over its points"
+        summary["run_seconds_note"] = "its program's run time shared evenly over its points"
         results.write_summary(d / "summary.json", summary)
         summaries.append(summary)
         entries.append(
@@ -285,6 +328,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
                 "final_return_mean": summary["final_return_mean"],
                 "final_return_ci95": summary["final_return_ci95"],
                 "convergence_trial": summary["convergence_trial"],
+                "seed_steps_per_second": summary["seed_steps_per_second"],
             }
         )
     ds = dataset(sweep, res.returns, res.terminated, seeds)
@@ -292,6 +336,13 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
     results.atomic_write(
         out / "sensitivity.png", lambda f: plots.sensitivity(sweep.axes, entries, summaries, f)
     )
+    write_table(sweep, entries, out)
+    if len(sweep.points) <= 12:
+        labelled = [
+            {**s, "algorithm": label(e["overrides"])}
+            for e, s in zip(entries, summaries, strict=True)
+        ]
+        results.atomic_write(out / "comparison.png", lambda f: plots.comparison(labelled, f))
     index = {
         "sweep": sweep.name,
         "title": sweep.title,
@@ -315,6 +366,39 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
     return index
 
 
+def label(overrides: dict[str, Any]) -> str:
+    return ", ".join(f"{k.split('.')[-1]}={v}" for k, v in overrides.items() if v != "")
+
+
+def write_table(sweep: Sweep, entries: list[dict], out: Path) -> None:
+    """``table.md`` and ``table.csv``: each point's settings, convergence trial, final return with
+    its 95% CI and seed-steps per second."""
+    import csv
+    import io
+
+    keys = list(sweep.axes)
+    head = [*keys, "convergence_trial", "final_return", "ci95_low", "ci95_high", "seed_steps_per_s"]
+    rows = []
+    for e in entries:
+        lo, hi = e["final_return_ci95"]
+        rows.append(
+            [
+                *(e["overrides"].get(k, "") for k in keys),
+                "" if e["convergence_trial"] is None else e["convergence_trial"],
+                f"{e['final_return_mean']:.1f}",
+                "" if lo is None else f"{lo:.1f}",
+                "" if hi is None else f"{hi:.1f}",
+                f"{e['seed_steps_per_second']:.0f}",
+            ]
+        )
+    buf = io.StringIO()
+    csv.writer(buf).writerows([head, *rows])
+    results.atomic_write(out / "table.csv", lambda f: f.write_text(buf.getvalue()))
+    md = [f"# {sweep.title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    md += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    results.atomic_write(out / "table.md", lambda f: f.write_text("\n".join(md) + "\n"))
+
+
 def dataset(sweep: Sweep, returns, terminated, seeds) -> xr.Dataset:
     """Dims (point, seed, trial), with one coordinate per axis along ``point``: a notebook gets
     one dim per axis of a product grid with ``ds.set_index(point=list(axes)).unstack("point")``."""
@@ -331,9 +415,10 @@ def dataset(sweep: Sweep, returns, terminated, seeds) -> xr.Dataset:
         },
     )
     for key, values in sweep.axes.items():
-        column = [p.overrides[key] for p in sweep.points]
-        if isinstance(values[0], list):
-            column = [json.dumps(v) for v in column]  # list-valued settings as text
+        column = [p.overrides.get(key, "") for p in sweep.points]
+        mixed = len({type(v) for v in column}) > 1
+        if mixed or isinstance(values[0], list):
+            column = [v if isinstance(v, str) else json.dumps(v) for v in column]  # as text
         ds.coords[key] = ("point", np.asarray(column))
     ds["returns"].attrs.update(long_name="sum of rewards per trial")
     ds.attrs.update(sweep=sweep.name, experiment=sweep.base, axes=json.dumps(list(sweep.axes)))

@@ -7,7 +7,13 @@ from typing import Any
 from vgbp_jax.agents import mlac, sarsa, vgbp
 from vgbp_jax.agents.base import Agent, Transition
 
-BUILDERS = {"vgbp-lstd": vgbp.make, "vgbp-llr": vgbp.make, "mlac": mlac.make, "sarsa": sarsa.make}
+BUILDERS = {
+    "vgbp-lstd": vgbp.make,
+    "vgbp-llr": vgbp.make,
+    "mlac": mlac.make,
+    "mlac-lstd": mlac.make,  # MLAC's actor with VGBP-LSTD's critic (the Section VII ablation)
+    "sarsa": sarsa.make,
+}
 
 
 def make(static: dict[str, Any], env) -> Agent:

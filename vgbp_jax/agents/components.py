@@ -81,6 +81,9 @@ class Critic(NamedTuple):
       uniform draw for a random memory-replacement rule)
     - ``end_of_trial(state, trajectory, hp) -> state``: per-trial learning
     - ``value(state, s, hp) -> V(s)``
+    - ``values_near(state, centre, points, hp) -> V(points)``: values at several points near
+      ``centre`` (candidate next states), exactly for the RBF critic and from the local fit at
+      ``centre`` for the LLR critic (one lookup instead of one per point)
     """
 
     init: Callable
@@ -89,6 +92,7 @@ class Critic(NamedTuple):
     observe: Callable
     end_of_trial: Callable
     value: Callable
+    values_near: Callable
 
 
 def lstd_critic(static: dict[str, Any], env) -> Critic:
@@ -106,6 +110,7 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
     p = math.prod(counts)
     solver = static["critic.solver"]
     terminal_init = static.get("critic.terminal_init", False)
+    per_step = static.get("critic.timing", "trial") == "step"
 
     def grid(hp):
         c = hp["critic"]["rbf"]
@@ -113,8 +118,11 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
 
     def init(hp):
         state = lstd.init(p, hp["critic"]["a0"], solver, hp["gamma"].dtype)
-        if not terminal_init:
-            return state
+        if terminal_init:
+            state = terminal_prior(state, hp)
+        return LSTDStepState(state, jnp.zeros(p, state.b.dtype)) if per_step else state
+
+    def terminal_prior(state, hp):
         g, env_p = grid(hp), hp["env"]
         points, known = env.terminal_projection(g.centres, env_p)
         phi = jax.vmap(lambda s: rbf.features(g, s))(points) * known[:, None]
@@ -122,18 +130,38 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
         r = jnp.full(points.shape[0], -env_p.penalty, phi.dtype)
         return lstd.update(state, phi, phi, phi.T @ r, solver)
 
-    def gradient(state: lstd.LSTDState, s, hp):
-        return rbf.value_gradient(state.theta, grid(hp), s)  # eq. (34)
+    def theta(state):
+        return state.lstd.theta if per_step else state.theta
+
+    def gradient(state, s, hp):
+        return rbf.value_gradient(theta(state), grid(hp), s)  # eq. (34)
 
     def at(state, s, hp):
         return gradient(state, s, hp), state
 
     def observe(state, tr: Transition, u, hp):
         del u
-        return state, gradient(state, tr.s_next, hp)
+        grad_next = gradient(state, tr.s_next, hp)
+        if per_step:
+            state = step_update(state, tr, hp)
+        return state, grad_next
 
-    def end_of_trial(state: lstd.LSTDState, traj: Transition, hp):
+    def step_update(state: LSTDStepState, tr: Transition, hp):
+        """Eqs. (36)-(39) after every step (``critic.timing = "step"``, the alternative the paper
+        found less steady): e_k = lambda gamma e_{k-1} + phi(s_k), a rank-one Sherman-Morrison
+        update of A^-1, b += e_k r_{k+1}, theta = A^-1 b."""
+        g = grid(hp)
+        phi = rbf.features(g, tr.s) * tr.mask
+        d = phi - hp["gamma"] * (1.0 - tr.terminal) * tr.mask * rbf.features(g, tr.s_next)
+        e = hp["gamma"] * hp["critic"]["lambda"] * state.trace + phi
+        c = lstd.woodbury(state.lstd.matrix, e[:, None], d[:, None])
+        b = state.lstd.b + e * tr.r
+        return LSTDStepState(lstd.LSTDState(c, b, c @ b), e)
+
+    def end_of_trial(state, traj: Transition, hp):
         """Eqs. (36)-(39) over the trial, then theta = A^-1 b (the per-trial critic update)."""
+        if per_step:
+            return state._replace(trace=jnp.zeros_like(state.trace))  # traces restart
         g = grid(hp)
         feats = jax.vmap(lambda s: rbf.features(g, s))
         e, dmat, eb = lstd.trial_statistics(
@@ -148,9 +176,20 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
         return lstd.update(state, e, dmat, eb, solver)
 
     def value(state, s, hp):
-        return rbf.value(state.theta, grid(hp), s)
+        return rbf.value(theta(state), grid(hp), s)
 
-    return Critic(init, at, gradient, observe, end_of_trial, value)
+    def values_near(state, centre, points, hp):
+        del centre
+        return jax.vmap(lambda x: value(state, x, hp))(points)
+
+    return Critic(init, at, gradient, observe, end_of_trial, value, values_near)
+
+
+class LSTDStepState(NamedTuple):
+    """The LSTD critic updated after every step: its statistics and the running trace."""
+
+    lstd: lstd.LSTDState
+    trace: Float[Array, " p"]
 
 
 class LLRCriticState(NamedTuple):
@@ -182,6 +221,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     rule, schedule = static["critic.replace"], static["critic.schedule"]
     sched_steps = static["critic.schedule_steps"]
     periodic = env.periodic()
+    per_trial = static.get("critic.timing", "step") == "trial"
 
     def tx(hp):
         return rates.transformation(hp["critic"], schedule, sched_steps)
@@ -213,6 +253,11 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         return grad, state._replace(value=v, neighbours=idx, weight=weight)
 
     def observe(state: LLRCriticState, tr: Transition, u, hp):
+        if per_trial:  # learn at the end of the trial instead; only look up the next state
+            return state, lookup(state.memory, tr.s_next, hp)[1]
+        return td_step(state, tr, u, hp)
+
+    def td_step(state: LLRCriticState, tr: Transition, u, hp):
         c = hp["critic"]
         mem = state.memory
         v_next, grad_next, _, _ = lookup(mem, tr.s_next, hp)
@@ -231,16 +276,32 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         return state._replace(memory=mem, trace=trace, opt=opt), grad_next
 
     def end_of_trial(state: LLRCriticState, traj: Transition, hp):
-        del traj, hp
+        if per_trial:  # ``critic.timing = "trial"``: the trial's TD steps, replayed in order
+
+            def replay(state, tr):
+                _, state = at(state, tr.s, hp)
+                return td_step(state, tr, jnp.zeros((), tr.r.dtype), hp)[0], None
+
+            state, _ = jax.lax.scan(replay, state, traj)
         return state._replace(trace=jnp.zeros_like(state.trace))
 
     def value(state: LLRCriticState, s, hp):
         return lookup(state.memory, s, hp)[0]
 
-    return Critic(init, at, gradient, observe, end_of_trial, value)
+    def values_near(state: LLRCriticState, centre, points, hp):
+        v, grad, _, _ = lookup(state.memory, centre, hp)
+        offsets = jax.vmap(lambda x: llr.offsets(x[:, None], centre, periodic)[:, 0])(points)
+        return v + offsets @ grad  # eq. (33) around the centre
+
+    return Critic(init, at, gradient, observe, end_of_trial, value, values_near)
 
 
-CRITICS = {"vgbp-lstd": lstd_critic, "vgbp-llr": llr_critic, "mlac": llr_critic}
+CRITICS = {
+    "vgbp-lstd": lstd_critic,
+    "vgbp-llr": llr_critic,
+    "mlac": llr_critic,
+    "mlac-lstd": lstd_critic,
+}
 
 
 def make_critic(static: dict[str, Any], env) -> Critic:

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from vgbp_jax.agents import rates
 from vgbp_jax.agents.base import Agent, Transition, explore
-from vgbp_jax.agents.components import LLRCriticState, llr_critic, process_model
+from vgbp_jax.agents.components import make_critic, process_model
 from vgbp_jax.approx import llr
 
 
@@ -39,7 +39,7 @@ class Actor(NamedTuple):
 
 
 class MLACState(NamedTuple):
-    critic: LLRCriticState
+    critic: Any  # components.LLRCriticState (mlac) or lstd.LSTDState (mlac-lstd)
     actor: Actor
     model: llr.LLRMemory
 
@@ -50,7 +50,7 @@ def make(static: dict[str, Any], env) -> Agent:
     rule = static["actor.replace"]
     gradient_at = static["actor.gradient_at"]
     periodic = env.periodic()
-    critic, model = llr_critic(static, env), process_model(static, env)
+    critic, model = make_critic(static, env), process_model(static, env)
 
     def tx(hp):
         return rates.transformation(
@@ -125,4 +125,4 @@ def make(static: dict[str, Any], env) -> Agent:
     def end_of_trial(state: MLACState, traj: Transition, hp):
         return state._replace(critic=critic.end_of_trial(state.critic, traj, hp))
 
-    return Agent("mlac", init, draw, act, observe, end_of_trial, greedy)
+    return Agent(static["algorithm"], init, draw, act, observe, end_of_trial, greedy)

@@ -1,0 +1,914 @@
+"""Reliability (issue "Reliability").
+
+1. Reproducibility: the same command gives the same numbers, and a seed gives the same numbers
+   alone (``--seeds 1 --seed s``) as inside a batch (``--seeds 4``), for every algorithm.
+2. Numerical robustness: the kernels (LLR, LSTD, RBF) under degenerate input, and whole tiny runs
+   under extreme but valid settings, give no NaN or Inf.
+3. Validated configuration (hypothesis): values inside the schema's ranges are accepted (and a few
+   of them run with finite returns); values outside, wrong types, unknown keys, K > N and wrong
+   list lengths are refused by ``vgbp run`` with status 2, one line on stderr and nothing written.
+4. Files: results in ``--out`` are kept without ``--force`` and replaced with it, and a run leaves
+   no temporary file behind.
+
+What does not hold yet is marked ``xfail(strict=True)`` with what was measured, so that a fix
+shows up as an unexpected pass.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import json
+import math
+import shutil
+import tempfile
+from pathlib import Path
+
+import hypothesis
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xarray as xr
+
+from vgbp_jax import cli, config, envs, experiment
+from vgbp_jax.approx import llr, lstd, rbf
+
+NAME = "pendulum-vgbp-lstd"
+BASELINES = ("pendulum-vgbp-llr", "pendulum-mlac", "pendulum-sarsa")
+SMALL_MODEL = {"model.memory": 200, "model.neighbours": 10}
+SMALL_CRITIC = {"critic.memory": 200, "critic.neighbours": 10}
+TINY = {  # settings that keep a run fast: small memories and RBF grids
+    "pendulum-vgbp-lstd": {**SMALL_MODEL, "critic.rbf.counts": [6, 6]},
+    "pendulum-vgbp-llr": {**SMALL_MODEL, **SMALL_CRITIC},
+    "pendulum-mlac": {**SMALL_MODEL, **SMALL_CRITIC, "actor.memory": 200},
+    "pendulum-sarsa": {"critic.rbf.counts": [6, 6]},
+}
+TRIALS = 3
+
+
+def toml_value(v) -> str:
+    """VALUE of ``--set KEY=VALUE`` in TOML syntax."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)
+
+
+def set_args(overrides: dict) -> list[str]:
+    return [a for k, v in overrides.items() for a in ("--set", f"{k}={toml_value(v)}")]
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def assert_one_error_line(err: str):
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("vgbp: error:"), err
+    assert len(lines[0]) > len("vgbp: error: "), err
+
+
+def nc_returns(out: Path) -> tuple[np.ndarray, np.ndarray]:
+    with xr.open_dataset(out / "results.nc") as ds:
+        return ds["returns"].values.copy(), ds["seed"].values.copy()
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
+
+
+def hidden_files(folder: Path) -> list[str]:
+    return [str(p) for p in folder.rglob("*") if p.name.startswith(".")]
+
+
+def tiny_config(name: str, overrides: dict | None = None) -> dict:
+    return config.load(name, {**TINY[name], "trials": TRIALS, "devices": 1, **(overrides or {})})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache():
+    """The persistent compilation cache, as every ``vgbp run`` turns it on (the test session's
+    own folder, see conftest.py): programs whose static part repeats load instead of compiling."""
+    cli.enable_compilation_cache()
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. Reproducibility
+
+CLI_RUN = [
+    "run",
+    NAME,
+    "--seeds",
+    "4",
+    "--seed",
+    "0",
+    "--trials",
+    str(TRIALS),
+    "--devices",
+    "1",
+    "--no-progress",
+    *set_args(TINY[NAME]),
+]
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reliability") / "first"
+    rc, _, stderr = run_main([*CLI_RUN, "--out", str(out)])
+    assert rc == 0, stderr
+    return out
+
+
+def test_the_same_command_twice_gives_identical_results(first_run, tmp_path):
+    out = tmp_path / "second"
+    rc, _, stderr = run_main([*CLI_RUN, "--out", str(out)])
+    assert rc == 0, stderr
+    old = json.loads((first_run / "summary.json").read_text())
+    new = json.loads((out / "summary.json").read_text())
+    for key in ("returns_mean", "returns_min", "returns_max", "final_return_mean"):
+        assert new[key] == old[key], key
+    assert len(new["returns_mean"]) == TRIALS
+    (r_old, s_old), (r_new, s_new) = nc_returns(first_run), nc_returns(out)
+    assert r_old.shape == (4, TRIALS)
+    np.testing.assert_array_equal(s_new, s_old)
+    np.testing.assert_array_equal(r_new, r_old)
+
+
+def test_a_seed_alone_equals_the_seed_in_a_batch_on_the_command_line(first_run, tmp_path):
+    """``--seeds 1 --seed 2`` against seed 2 of ``--seeds 4 --seed 0``, every trial."""
+    out = tmp_path / "alone"
+    argv = [*CLI_RUN, "--out", str(out)]
+    argv[argv.index("--seeds") + 1], argv[argv.index("--seed") + 1] = "1", "2"
+    rc, _, stderr = run_main(argv)
+    assert rc == 0, stderr
+    alone, seeds = nc_returns(out)
+    batch, batch_seeds = nc_returns(first_run)
+    np.testing.assert_array_equal(seeds, [2])
+    np.testing.assert_array_equal(batch_seeds, [0, 1, 2, 3])
+    np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_a_seed_alone_equals_the_seed_in_a_batch(name):
+    batch = experiment.run(tiny_config(name, {"seeds": 4, "seed": 0})).returns
+    alone = experiment.run(tiny_config(name, {"seeds": 1, "seed": 2})).returns
+    assert batch.shape == (4, TRIALS) and alone.shape == (1, TRIALS)
+    assert np.all(np.isfinite(batch))
+    assert len(np.unique(batch[:, 0])) == 4  # the seeds differ, so the comparison means something
+    np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
+
+
+MICRO_BATCH_REASON = (
+    "measured with micro_batch=0 (every run of a device at once, so the batch shape follows the "
+    "number of seeds): trial 3 of seed 2 alone differs from seed 2 in a batch of 4 by 2.6e-5 "
+    "(VGBP-LSTD) and 2.3e-2 (MLAC) relative; trials 1-2 agree to 1.1e-7; VGBP-LLR agrees "
+    "exactly and Sarsa to 1.1e-7. Cause: XLA:CPU contracts a*b+c into an FMA within a fusion "
+    "only, and fusions differ for a batch of 1 (whose run axis XLA removes) and of 4: e.g. "
+    "MLAC's actor update pi(s) + alpha*g rounds once alone, twice in the batch; the reward "
+    "-(q s s + p a a) and RBF features differ the same way; and llr.fit's neighbour means "
+    "dx @ w, y @ w become [3,K]x[K] dots alone and [4,3,K]x[4,K] batched dots, summed in another "
+    "order. With --xla_cpu_max_isa=AVX (no FMA) all three algorithms agree bitwise over 3 trials"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=MICRO_BATCH_REASON)
+@pytest.mark.parametrize("name", ["pendulum-vgbp-lstd", "pendulum-mlac"])
+def test_a_seed_alone_equals_the_seed_in_a_batch_without_micro_batches(name):
+    if "micro_batch" not in config.schema():
+        pytest.skip("no micro_batch setting")
+    batch = experiment.run(tiny_config(name, {"seeds": 4, "seed": 0, "micro_batch": 0})).returns
+    alone = experiment.run(tiny_config(name, {"seeds": 1, "seed": 2, "micro_batch": 0})).returns
+    np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. Numerical robustness: the kernels
+
+PERIODIC = (True, False, False)  # the pendulum model's inputs: angle, velocity, action
+SCALING = np.array([1.0, 0.1, 1.0], np.float32)
+K = 10
+Q = np.array([3.1, -0.5, 0.0], np.float32)  # near the wrap at +-pi
+SLOPES = np.array([[0.1, 0.03, 0.02], [-0.5, 0.9, 0.7]], np.float32)
+INTERCEPT = np.array([0.05, -0.2], np.float32)
+
+llr_query = jax.jit(llr.query, static_argnums=(3, 5))
+
+
+def offsets(x: np.ndarray, q: np.ndarray) -> np.ndarray:
+    d = (x - q[:, None]).astype(np.float64)
+    d[0] = (d[0] + np.pi) % (2 * np.pi) - np.pi
+    return d
+
+
+def affine(x: np.ndarray) -> np.ndarray:
+    """The true local model around Q: y = SLOPES (x - Q) + INTERCEPT (angle wrapped)."""
+    return (SLOPES @ offsets(x, Q) + INTERCEPT[:, None]).astype(np.float32)
+
+
+def memory(x: np.ndarray, y: np.ndarray, slots: int = 50) -> llr.LLRMemory:
+    """An LLR memory of ``slots`` slots holding the columns of x, y as its valid samples."""
+    n = x.shape[1]
+    xs, ys, valid = np.zeros((3, slots)), np.zeros((2, slots)), np.zeros(slots, bool)
+    xs[:, :n], ys[:, :n], valid[:n] = x, y, True
+    return llr.LLRMemory(
+        jnp.asarray(xs, jnp.float32),
+        jnp.asarray(ys, jnp.float32),
+        jnp.asarray(valid),
+        jnp.asarray(n, jnp.int32),
+    )
+
+
+def query(mem, q=Q, ridge=1e-6) -> np.ndarray:
+    beta = llr_query(mem, jnp.asarray(q), jnp.asarray(SCALING), K, jnp.float32(ridge), PERIODIC)
+    beta = np.asarray(beta)
+    assert beta.shape == (2, 4)
+    assert np.all(np.isfinite(beta)), beta
+    return beta
+
+
+def near_q(rng, n: int, spread=(0.1, 1.0, 0.5)) -> np.ndarray:
+    x = Q[:, None] + np.asarray(spread)[:, None] * rng.normal(size=(3, n))
+    x[0] = (x[0] + np.pi) % (2 * np.pi) - np.pi  # stored angles are wrapped
+    return x.astype(np.float32)
+
+
+def test_llr_with_fewer_valid_samples_than_k(rng):
+    """Four samples (n + 1: an affine fit in 3 inputs is exactly determined) in a 50-slot memory,
+    K = 10: the six empty slots picked get weight 0 and the fit recovers the affine function."""
+    x = near_q(rng, 4)
+    mem = memory(x, affine(x))
+    _, weight = llr.nearest(mem, jnp.asarray(Q), jnp.asarray(SCALING), K, PERIODIC)
+    assert float(jnp.sum(weight)) == 4.0
+    beta = query(mem)
+    np.testing.assert_allclose(beta[:, :3], SLOPES, atol=2e-3)
+    np.testing.assert_allclose(beta[:, 3], INTERCEPT, atol=1e-4)
+
+
+def test_llr_with_one_or_two_samples(rng):
+    x = near_q(rng, 1)
+    beta = query(memory(x, affine(x)))
+    np.testing.assert_array_equal(beta[:, :3], 0.0)  # no spread: no slope
+    np.testing.assert_allclose(beta[:, 3], affine(x)[:, 0], rtol=1e-6)
+    x = near_q(rng, 2)
+    beta = query(memory(x, affine(x)))  # under-determined: the ridge picks a small solution
+    assert np.max(np.abs(beta)) < 10.0
+
+
+def test_llr_with_identical_neighbours(rng):
+    x = np.repeat(near_q(rng, 1), 30, axis=1)
+    y = np.repeat(np.array([[0.1], [-0.3]], np.float32), 30, axis=1)
+    beta = query(memory(x, y))
+    np.testing.assert_array_equal(beta[:, :3], 0.0)
+    np.testing.assert_allclose(beta[:, 3], [0.1, -0.3], rtol=1e-6)
+    # the same input with different outputs: no slope, the prediction an average of them
+    y = rng.normal(size=(2, 30)).astype(np.float32)
+    beta = query(memory(x, y))
+    np.testing.assert_array_equal(beta[:, :3], 0.0)
+    assert np.all(y.min(axis=1) <= beta[:, 3]) and np.all(beta[:, 3] <= y.max(axis=1))
+
+
+def test_llr_with_the_same_action_in_every_neighbour(rng):
+    """Rank-deficient: no spread in the action. The state slopes are fitted, the action slope is
+    0 (the documented behaviour of the centred ridge fit), nothing is NaN."""
+    x = near_q(rng, 30)
+    x[2] = 0.5
+    beta = query(memory(x, affine(x)))
+    np.testing.assert_allclose(beta[:, :2], SLOPES[:, :2], atol=2e-3)
+    np.testing.assert_allclose(beta[:, 2], 0.0, atol=1e-6)
+
+
+def test_llr_with_an_empty_memory():
+    mem = llr.init(50, 3, 2)
+    idx, weight = llr.nearest(mem, jnp.asarray(Q), jnp.asarray(SCALING), K, PERIODIC)
+    np.testing.assert_array_equal(np.asarray(weight), 0.0)
+    assert idx.shape == (K,)
+    np.testing.assert_array_equal(query(mem), 0.0)
+
+
+# The two valid samples the MLAC process model holds at step 1 of seed 0 (tiny settings), and the
+# query MLAC makes there, (s_1, a_1): two samples have a rank-one centred covariance.
+TWO_SAMPLES = (
+    np.array([[-np.pi, 3.128167], [0.0, -0.8800235], [-1.0353731, 0.0]], np.float32),
+    np.array([[-0.01342583, -0.0246222], [-0.8800235, 0.1321432]], np.float32),
+    np.array([3.128167, -0.8800235, 0.0], np.float32),
+)
+
+TINY_RIDGE_REASON = (
+    "rank-deficient neighbourhoods with a ridge far below float32's eps times the covariance: "
+    "the pivot of llr.spd_solve cancels to <= 0, is clamped to finfo.tiny, and its sqrt (1e-19) "
+    "divides; measured beta = +-inf/NaN at ridge 1e-12 for the two MLAC samples, |beta| = "
+    "6e29 at ridge 1e-10 for the collinear inputs (the schema accepts any ridge > 0)"
+)
+
+
+def _collinear(rng):
+    """30 samples whose action is half their velocity: collinear inputs, up to rounding."""
+    x = near_q(rng, 30)
+    x[2] = 0.5 * x[1]
+    return x, affine(x), Q
+
+
+@pytest.mark.parametrize(
+    ("case", "ridge"),
+    [
+        ("two samples", 1e-6),
+        pytest.param(
+            "two samples", 1e-12, marks=pytest.mark.xfail(strict=True, reason=TINY_RIDGE_REASON)
+        ),
+        ("collinear", 1e-6),
+        pytest.param(
+            "collinear", 1e-10, marks=pytest.mark.xfail(strict=True, reason=TINY_RIDGE_REASON)
+        ),
+    ],
+)
+def test_llr_rank_deficient_fit_stays_bounded(case, ridge, rng):
+    x, y, q = TWO_SAMPLES if case == "two samples" else _collinear(rng)
+    beta = query(memory(x, y, slots=200), q=q, ridge=ridge)
+    assert np.max(np.abs(beta)) < 1e3, beta
+
+
+def collinear_features(rng, steps=100, p=12, eps=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised features whose columns are all (nearly, for eps > 0) the same: a rank-one
+    (nearly) E^T D, so A = a0 I + E^T D is as ill-conditioned as a0 makes it."""
+    base = rng.random((steps + 1, 1))
+    feats = base * np.ones((1, p)) + eps * rng.random((steps + 1, p))
+    feats = (feats / feats.sum(axis=1, keepdims=True)).astype(np.float32)
+    r = (-10.0 * rng.random(steps)).astype(np.float32)
+    return feats, r
+
+
+def lstd_trials(feats, r, a0, solver, trials=5, gamma=0.97, lam=0.3) -> lstd.LSTDState:
+    steps = len(r)
+    ones = jnp.ones(steps, jnp.float32)
+
+    @jax.jit
+    def update(state):
+        g, lam_ = jnp.float32(gamma), jnp.float32(lam)
+        e, d, eb = lstd.trial_statistics(feats[:-1], feats[1:], r, ones, g, lam_, ones)
+        return lstd.update(state, e, d, eb, solver)
+
+    state = lstd.init(feats.shape[1], jnp.float32(a0), solver, jnp.float32)
+    for _ in range(trials):
+        state = update(state)
+    return state
+
+
+def lstd_reference(feats, r, a0, trials=5, gamma=0.97, lam=0.3) -> np.ndarray:
+    """theta = A^-1 b in float64, eqs. (36)-(39) written out."""
+    phi, phi_next = feats[:-1].astype(np.float64), feats[1:].astype(np.float64)
+    k = np.arange(len(r))
+    lag = k[:, None] - k[None, :]
+    e = np.where(lag >= 0, (lam * gamma) ** np.maximum(lag, 0), 0.0) @ phi
+    a = a0 * np.eye(phi.shape[1]) + trials * e.T @ (phi - gamma * phi_next)
+    return np.linalg.solve(a, trials * e.T @ r.astype(np.float64))
+
+
+@pytest.mark.parametrize("solver", lstd.SOLVERS)
+@pytest.mark.parametrize("eps", [0.0, 1e-6, 1e-3], ids=["collinear", "nearly-1e-6", "nearly-1e-3"])
+def test_lstd_with_an_ill_conditioned_a_stays_finite(solver, eps, rng):
+    assert config.load(NAME, {"critic.a0": 1e-8})["critic.a0"] == 1e-8  # the schema allows it
+    feats, r = collinear_features(rng, eps=eps)
+    state = lstd_trials(feats, r, 1e-8, solver)
+    for name, x in zip(state._fields, state, strict=True):
+        assert np.all(np.isfinite(np.asarray(x))), name
+    assert np.all(np.isfinite(feats[:-1] @ np.asarray(state.theta)))
+
+
+WOODBURY_REASON = (
+    "the Woodbury solver carries C = A^-1 = I / a0 in float32; for a0 = 1e-8 and collinear "
+    "features (cond(A) = 1.8e8) V = phi theta is off by a factor of 3 (relative error 3.0; "
+    "8.5e-4 at a0 = 1e-4, 1.2e-7 at 0.5), where the solve solver is within 6e-7"
+)
+
+
+@pytest.mark.parametrize(
+    ("solver", "a0"),
+    [
+        ("solve", 0.5),
+        ("woodbury", 0.5),
+        ("solve", 1e-8),
+        pytest.param(
+            "woodbury", 1e-8, marks=pytest.mark.xfail(strict=True, reason=WOODBURY_REASON)
+        ),
+    ],
+)
+def test_lstd_values_match_float64_for_an_ill_conditioned_a(solver, a0, rng):
+    feats, r = collinear_features(rng)
+    theta = np.asarray(lstd_trials(feats, r, a0, solver).theta)
+    v, v_ref = feats[:-1] @ theta, feats[:-1].astype(np.float64) @ lstd_reference(feats, r, a0)
+    assert np.max(np.abs(v - v_ref)) <= 1e-3 * np.max(np.abs(v_ref))
+
+
+FAR = [(1e6, 1e4), (-1e6, -1e4), (1e6, -1e4), (0.0, 1e4), (-1e6, 0.0), (np.pi, -1e4)]
+
+
+@pytest.mark.parametrize("counts", [(20, 20), (6, 6)], ids=["20x20", "6x6"])
+@pytest.mark.parametrize("state", FAR, ids=[f"{a:g},{b:g}" for a, b in FAR])
+def test_rbf_far_outside_the_grid(counts, state, rng):
+    grid = rbf.make_grid(counts, [-np.pi, -25.0], [np.pi, 25.0], (True, False), jnp.float32)
+    s = jnp.asarray(state, jnp.float32)
+    theta = jnp.asarray(rng.normal(size=math.prod(counts)), jnp.float32)
+    phi, jac = jax.jit(rbf.features_and_jacobian)(grid, s)
+    grad = jax.jit(rbf.value_gradient)(theta, grid, s)
+    value = jax.jit(rbf.value)(theta, grid, s)
+    for x in (phi, jac, grad, value):
+        assert np.all(np.isfinite(np.asarray(x)))
+    assert np.all(np.asarray(phi) >= 0.0)
+    assert float(jnp.sum(phi)) == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(grad, theta @ jac, rtol=1e-4, atol=1e-4)
+    if abs(state[1]) > 25.0:  # saturated on the outermost velocity centre
+        edge = jnp.asarray([state[0], np.sign(state[1]) * 1e3], jnp.float32)
+        # (jitted both: a float32 angle of 1e6 wraps with an error of its ulp, 0.06, which
+        # differs between compiled and eager evaluation)
+        np.testing.assert_allclose(phi, jax.jit(rbf.features)(grid, edge), atol=1e-6)
+
+
+def test_rbf_far_outside_a_four_dimensional_grid():
+    env, _ = envs.make("manipulator")
+    low, high = [-1.2, -0.8, -1.2, -0.8], [1.2, 0.8, 1.2, 0.8]
+    grid = rbf.make_grid([5, 3, 5, 3], low, high, env.periodic(), jnp.float32)
+    for s in ([1e6, 1e4, -1e6, -1e4], [-1e6, 0.0, 0.0, 1e4]):
+        phi, jac = rbf.features_and_jacobian(grid, jnp.asarray(s, jnp.float32))
+        assert np.all(np.isfinite(np.asarray(phi))) and np.all(np.isfinite(np.asarray(jac)))
+        assert float(jnp.sum(phi)) == pytest.approx(1.0, abs=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. Numerical robustness: whole runs with extreme but valid settings
+#
+# One compiled program per algorithm: the extreme settings are traced, so they are rows of the
+# run axis of one program (as the points of a sweep are), each row one setting.
+
+_PROGRAMS: dict = {}
+
+
+def run_rows(name: str, rows: list[dict]) -> tuple[np.ndarray, list[list[str]]]:
+    """Returns (R, trials) and, per row, the final agent-state leaves that are not finite."""
+    cfgs = [tiny_config(name, {"seeds": 1, **row}) for row in rows]
+    static = config.static_part(cfgs[0])
+    assert all(config.static_part(c) == static for c in cfgs), "only traced settings may vary"
+    if static not in _PROGRAMS:
+        _PROGRAMS[static] = experiment.build(
+            {k: list(v) if isinstance(v, tuple) else v for k, v in static}
+        )
+    prog = _PROGRAMS[static]
+    size = cfgs[0].get("micro_batch") or 8  # one shape for every call: compiled once
+    returns, bad = [], []
+    for lo in range(0, len(cfgs), size):
+        chunk = cfgs[lo : lo + size]
+        n = len(chunk)
+        chunk = chunk + [chunk[-1]] * (size - n)
+        hp = jax.tree.map(
+            lambda *xs: np.concatenate(xs), *[experiment.batch_hp(c, 1) for c in chunk]
+        )
+        seeds = np.array([c["seed"] for c in chunk], np.uint32)
+        r, _, state = prog.fn(seeds, prog.place(hp))
+        returns.append(np.asarray(r)[:n])
+        leaves = jax.tree_util.tree_leaves_with_path(state)
+        for i in range(n):
+            bad.append(
+                [
+                    jax.tree_util.keystr(path)
+                    for path, x in leaves
+                    if jnp.issubdtype(x.dtype, jnp.floating)
+                    and not np.all(np.isfinite(np.asarray(x)[i]))
+                ]
+            )
+    return np.concatenate(returns), bad
+
+
+MLAC_RIDGE_REASON = (
+    "measured: MLAC with model.ridge <= 1e-12 gives NaN returns from trial 1 (1e-10 and above "
+    "finite). At step 1 the model holds two samples; the query at (s_1, a_1) returns "
+    "beta_a = -inf (see test_llr_rank_deficient_fit_stays_bounded), g = dV/ds beta_a = 0 * inf "
+    "= NaN, and the actor memory turns NaN"
+)
+A0_REASON = (
+    "measured: critic.a0 <= 1e-20 leaves critic.theta non-finite after 3 trials (float32 "
+    "A0^-1 = I / a0 overflows in the Woodbury products); a0 <= 1e-25 gives NaN returns within 6"
+)
+
+EXTREMES = {
+    "pendulum-vgbp-lstd": {
+        "lambda=0": {"critic.lambda": 0.0},
+        "lambda=1": {"critic.lambda": 1.0},
+        "sigma=0": {"explore.sigma": 0.0},
+        "gamma=0": {"gamma": 0.0},
+        "model.ridge=1e-30": {"model.ridge": 1e-30},
+        "a0=1e-8": {"critic.a0": 1e-8},
+        "a0=1e-30": {"critic.a0": 1e-30},
+    },
+    "pendulum-vgbp-llr": {
+        "lambda=0": {"critic.lambda": 0.0},
+        "lambda=1": {"critic.lambda": 1.0},
+        "sigma=0": {"explore.sigma": 0.0},
+        "gamma=0": {"gamma": 0.0},
+        "model.ridge=1e-30": {"model.ridge": 1e-30},
+        "critic.ridge=1e-30": {"critic.ridge": 1e-30},
+    },
+    "pendulum-mlac": {
+        "lambda=0": {"critic.lambda": 0.0},
+        "lambda=1": {"critic.lambda": 1.0},
+        "sigma=0": {"explore.sigma": 0.0},
+        "gamma=0": {"gamma": 0.0},
+        "model.ridge=1e-8": {"model.ridge": 1e-8},
+        "model.ridge=1e-30": {"model.ridge": 1e-30},
+        "critic.ridge=1e-30": {"critic.ridge": 1e-30},
+        "actor.ridge=1e-30": {"actor.ridge": 1e-30},
+    },
+    "pendulum-sarsa": {
+        "lambda=0": {"critic.lambda": 0.0},
+        "lambda=1": {"critic.lambda": 1.0},
+        "gamma=0": {"gamma": 0.0},
+        "greedy": {"explore.epsilon_min": 0.0, "explore.epsilon_decay": 0.0},
+        "random": {"explore.epsilon_min": 1.0},
+    },
+}
+KNOWN = {
+    ("pendulum-mlac", "model.ridge=1e-30"): MLAC_RIDGE_REASON,
+    ("pendulum-vgbp-lstd", "a0=1e-30"): A0_REASON,
+}
+
+
+@functools.cache
+def extreme_runs(name: str) -> dict:
+    returns, bad = run_rows(name, list(EXTREMES[name].values()))
+    return dict(zip(EXTREMES[name], zip(returns, bad, strict=True), strict=True))
+
+
+def _extreme_params():
+    for name, rows in EXTREMES.items():
+        for label in rows:
+            reason = KNOWN.get((name, label))
+            marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
+            yield pytest.param(
+                name, label, marks=marks, id=f"{name.removeprefix('pendulum-')}-{label}"
+            )
+
+
+@pytest.mark.parametrize(("name", "label"), list(_extreme_params()))
+def test_extreme_but_valid_settings_give_finite_runs(name, label):
+    returns, bad_state = extreme_runs(name)[label]
+    assert returns.shape == (TRIALS,)
+    assert np.all(np.isfinite(returns)), returns
+    assert not bad_state, f"non-finite final state: {bad_state}"
+
+
+def test_zero_exploration_never_moves_the_pendulum():
+    """sigma = 0: the optimistic critic's gradient is 0, so the first actions are 0; the model
+    then holds action 0 only, so its action slope is 0 (rank-deficient fit) and so is every later
+    action: every trial is the zero-action trial."""
+    for name in ("pendulum-vgbp-lstd", "pendulum-mlac"):
+        returns, _ = extreme_runs(name)["sigma=0"]
+        np.testing.assert_allclose(returns, -4934.8, rtol=1e-4)  # the zero-action return
+
+
+# ------------------------------------------------------------------------------------------------
+# 3. Validated configuration, property-based
+
+
+def floats_in(lo=None, hi=None, *, lo_open=False, hi_open=False):
+    return st.floats(
+        min_value=lo,
+        max_value=hi,
+        exclude_min=lo_open,
+        exclude_max=hi_open,
+        allow_nan=False,
+        allow_infinity=False,
+    )
+
+
+def log_uniform(lo: float, hi: float):
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0**e))
+
+
+POSITIVE = floats_in(0.0, lo_open=True)
+NONNEGATIVE = floats_in(0.0)
+VALID = {  # keys of pendulum-vgbp-lstd, static and traced, with values inside their ranges
+    "gamma": floats_in(0.0, 1.0, hi_open=True),
+    "critic.lambda": floats_in(0.0, 1.0),
+    "critic.a0": POSITIVE,
+    "critic.solver": st.sampled_from(lstd.SOLVERS),
+    "explore.sigma": NONNEGATIVE,
+    "explore.every": st.integers(1, 1_000_000),
+    "model.ridge": POSITIVE,
+    "model.scaling": st.lists(NONNEGATIVE, min_size=3, max_size=3),
+    "model.replace": st.sampled_from(llr.REPLACEMENT_RULES),
+    "model.query_action": st.sampled_from(["zero", "previous"]),
+    "env.dt": POSITIVE,
+    "env.a_max": POSITIVE,
+    "env.q": st.lists(NONNEGATIVE, min_size=2, max_size=2),
+    "env.substeps": st.integers(1, 1000),
+    "env.steps": st.integers(1, 100_000),
+    "trials": st.integers(1, 1_000_000),
+    "seeds": st.integers(1, 1_000_000),
+    "seed": st.integers(0, 2**31 - 1),
+}
+
+
+@st.composite
+def valid_overrides(draw) -> dict:
+    keys = draw(st.lists(st.sampled_from(sorted(VALID)), max_size=6, unique=True))
+    overrides = {k: draw(VALID[k]) for k in keys}
+    if draw(st.booleans()):  # K <= N
+        n = draw(st.integers(1, 10_000_000))
+        overrides["model.memory"] = n
+        overrides["model.neighbours"] = draw(st.integers(1, n))
+    if draw(st.booleans()):  # at most 20000 basis functions
+        a = draw(st.integers(1, 10_000))
+        overrides["critic.rbf.counts"] = [a, draw(st.integers(1, min(10_000, 20_000 // a)))]
+    return overrides
+
+
+@hypothesis.settings(max_examples=60, deadline=None)
+@hypothesis.given(valid_overrides())
+def test_valid_overrides_are_accepted(overrides):
+    cfg = config.load(NAME, overrides)
+    for key, value in overrides.items():
+        assert cfg[key] == value, key
+    # the same through the command line's KEY=VALUE syntax: floats survive the round trip exactly
+    parsed = dict(config.parse_override(f"{k}={toml_value(v)}") for k, v in overrides.items())
+    assert config.load(NAME, parsed) == cfg
+
+
+TRACED = {  # traced keys only: every example runs on one compiled program
+    "gamma": floats_in(0.0, 1.0, hi_open=True),
+    "critic.lambda": floats_in(0.0, 1.0),
+    "explore.sigma": floats_in(0.0, 10.0),
+    "explore.every": st.integers(1, 200),
+    "critic.a0": log_uniform(1e-8, 1e8),
+    "model.ridge": log_uniform(1e-8, 1.0),
+}
+
+
+@hypothesis.settings(max_examples=5, deadline=None)
+@hypothesis.given(st.fixed_dictionaries({}, optional=TRACED))
+def test_valid_traced_settings_run_with_finite_returns(overrides):
+    returns, bad = run_rows(NAME, [{**overrides, "seed": 0}, {**overrides, "seed": 1}])
+    assert np.all(np.isfinite(returns)), returns
+    assert not any(bad), bad
+
+
+SCHEMA = config.schema("pendulum", "vgbp-lstd")
+FLOAT_RANGES = {  # key: (lo, hi, lo_open, hi_open), as in the schema
+    "gamma": (0.0, 1.0, False, True),
+    "critic.lambda": (0.0, 1.0, False, False),
+    "explore.sigma": (0.0, None, False, False),
+    "critic.a0": (0.0, None, True, False),
+    "model.ridge": (0.0, None, True, False),
+    "env.dt": (0.0, None, True, False),
+    "env.a_max": (0.0, None, True, False),
+    "env.damping": (0.0, None, False, False),
+}
+INT_RANGES = {
+    "explore.every": (1, 1_000_000),
+    "model.memory": (1, 10_000_000),
+    "model.neighbours": (1, 10_000_000),
+    "env.steps": (1, 100_000),
+    "env.substeps": (1, 1000),
+    "seeds": (1, 1_000_000),
+    "trials": (1, 1_000_000),
+    "seed": (0, 2**31 - 1),
+}
+LIST_LENGTHS = {  # key: (length, a valid element)
+    "model.scaling": (3, 1.0),
+    "critic.rbf.counts": (2, 6),
+    "critic.rbf.low": (2, -1.0),
+    "env.q": (2, 1.0),
+    "env.p": (1, 1.0),
+    "env.s0": (2, 0.0),
+}
+NOT_A_NUMBER = ['"0.5"', "true", "[0.5]", "{ a = 1 }", "fast", "1979-05-27"]
+NOT_AN_INT = ["1.5", "3.0", "true", '"3"', "[3]", "fast"]
+NOT_A_LIST = ["1.0", "3", '"a"', "true", "{ a = 1 }"]
+NOT_A_STR = ["1", "2.5", "true", "[1]"]
+
+
+def _check_range(key: str) -> None:  # the table above is the schema's
+    s = SCHEMA[key]
+    lo, hi, lo_open, hi_open = FLOAT_RANGES[key]
+    assert (s.lo, s.hi, s.lo_open, s.hi_open) == (lo, hi, lo_open, hi_open), key
+
+
+@st.composite
+def out_of_range_float(draw):
+    key = draw(st.sampled_from(sorted(FLOAT_RANGES)))
+    lo, hi, lo_open, hi_open = FLOAT_RANGES[key]
+    below = floats_in(hi=lo).filter(lambda v: v < lo or (lo_open and v == lo))
+    above = (
+        floats_in(lo=hi).filter(lambda v: v > hi or (hi_open and v == hi))
+        if hi is not None
+        else below
+    )
+    return NAME, [f"{key}={draw(st.one_of(below, above))!r}"]
+
+
+@st.composite
+def non_finite(draw):
+    key = draw(st.sampled_from([*FLOAT_RANGES, "model.scaling"]))
+    value = draw(st.sampled_from(["nan", "inf", "-inf", "+inf", "-nan"]))
+    return NAME, [f"{key}=[1.0, {value}, 1.0]" if key == "model.scaling" else f"{key}={value}"]
+
+
+@st.composite
+def out_of_range_int(draw):
+    key = draw(st.sampled_from(sorted(INT_RANGES)))
+    lo, hi = INT_RANGES[key]
+    value = draw(st.one_of(st.integers(max_value=lo - 1), st.integers(min_value=hi + 1)))
+    return NAME, [f"{key}={value}"]
+
+
+@st.composite
+def wrong_type(draw):
+    kind = draw(st.sampled_from(["float", "int", "list", "str"]))
+    if kind == "float":
+        return NAME, [
+            f"{draw(st.sampled_from(sorted(FLOAT_RANGES)))}={draw(st.sampled_from(NOT_A_NUMBER))}"
+        ]
+    if kind == "int":
+        return NAME, [
+            f"{draw(st.sampled_from(sorted(INT_RANGES)))}={draw(st.sampled_from(NOT_AN_INT))}"
+        ]
+    if kind == "list":
+        key = draw(st.sampled_from(sorted(LIST_LENGTHS)))
+        n, item = LIST_LENGTHS[key]
+        bad_item = '"a"' if draw(st.booleans()) else ("1.5" if isinstance(item, int) else "true")
+        items = [toml_value(item)] * n
+        items[draw(st.integers(0, n - 1))] = bad_item
+        value = draw(st.sampled_from([*NOT_A_LIST, "[" + ", ".join(items) + "]"]))
+        return NAME, [f"{key}={value}"]
+    key = draw(st.sampled_from(["critic.solver", "model.replace", "model.query_action"]))
+    word = st.from_regex(r"[a-z][a-z_]{0,12}", fullmatch=True).filter(
+        lambda w: w not in SCHEMA[key].choices and w not in ("true", "false", "inf", "nan")
+    )
+    return NAME, [f"{key}={draw(st.one_of(st.sampled_from(NOT_A_STR), word))}"]
+
+
+@st.composite
+def unknown_key(draw):
+    key = draw(
+        st.from_regex(r"[a-z][a-z_]{0,10}(\.[a-z][a-z_]{0,10}){0,2}", fullmatch=True).filter(
+            lambda k: k not in SCHEMA
+        )
+    )
+    return NAME, [f"{key}={draw(st.sampled_from(['1', '0.5', 'true', '[1]']))}"]
+
+
+@st.composite
+def k_above_n(draw):
+    name, prefix = draw(
+        st.sampled_from(
+            [
+                ("pendulum-vgbp-lstd", "model"),
+                ("pendulum-vgbp-llr", "model"),
+                ("pendulum-vgbp-llr", "critic"),
+                ("pendulum-mlac", "critic"),
+                ("pendulum-mlac", "actor"),
+            ]
+        )
+    )
+    n = draw(st.integers(1, 10_000))
+    k = draw(st.integers(n + 1, 10_000_000))
+    return name, [f"{prefix}.memory={n}", f"{prefix}.neighbours={k}"]
+
+
+@st.composite
+def wrong_length(draw):
+    key = draw(st.sampled_from(sorted(LIST_LENGTHS)))
+    n, item = LIST_LENGTHS[key]
+    length = draw(st.integers(0, 6).filter(lambda m: m != n))
+    return NAME, [f"{key}={toml_value([item] * length)}"]
+
+
+@st.composite
+def too_many_rbfs(draw):
+    a = draw(st.integers(3, 10_000))
+    b = draw(st.integers(20_000 // a + 1, 10_000))
+    return NAME, [f"critic.rbf.counts=[{a}, {b}]"]
+
+
+INVALID = st.one_of(
+    out_of_range_float(),
+    non_finite(),
+    out_of_range_int(),
+    wrong_type(),
+    unknown_key(),
+    k_above_n(),
+    wrong_length(),
+    too_many_rbfs(),
+)
+
+
+class RunReached(Exception):
+    """experiment.run was called: the input got past validation."""
+
+
+def _must_not_run(cfg, **kwargs):
+    raise RunReached(f"validation let it through: {cfg}")
+
+
+def test_the_invalid_strategies_match_the_schema():
+    for key in FLOAT_RANGES:
+        _check_range(key)
+    for key, (lo, hi) in INT_RANGES.items():
+        assert (SCHEMA[key].lo, SCHEMA[key].hi) == (lo, hi), key
+    cfg = config.load(NAME)
+    for key, (n, _) in LIST_LENGTHS.items():
+        assert len(cfg[key]) == n, key
+
+
+@hypothesis.settings(max_examples=150, deadline=None)
+@hypothesis.given(INVALID)
+def test_invalid_overrides_exit_2_with_one_line_and_write_nothing(case):
+    name, sets = case
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(experiment, "run", _must_not_run)
+        out = Path(tmp) / "out"
+        out.mkdir()
+        argv = ["run", name, "--no-progress", "--out", str(out)]
+        argv += [a for s in sets for a in ("--set", s)]
+        rc, stdout, stderr = run_main(argv)
+        assert rc == 2, (argv, stderr)
+        assert_one_error_line(stderr)
+        assert stdout == ""
+        assert list(out.iterdir()) == []
+        assert sorted(p.name for p in Path(tmp).iterdir()) == ["out"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=RunReached,
+    reason="measured: --devices (default 0) always replaces --set devices=..., so "
+    "--set devices=-1 is never validated and the run goes ahead",
+)
+def test_set_devices_is_validated(tmp_path, monkeypatch):
+    monkeypatch.setattr(experiment, "run", _must_not_run)
+    rc, _, stderr = run_main(["run", NAME, "--set", "devices=-1", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert_one_error_line(stderr)
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. Files
+
+
+def test_existing_results_are_kept_without_force(first_run):
+    before = snapshot(first_run)
+    assert sorted(before) == ["learning_curve.png", "results.nc", "summary.json"]
+    rc, stdout, stderr = run_main([*CLI_RUN, "--out", str(first_run)])
+    assert rc == 2
+    assert_one_error_line(stderr)
+    assert "--force" in stderr
+    assert stdout == ""
+    assert snapshot(first_run) == before
+
+
+def test_force_overwrites_existing_results(first_run, tmp_path):
+    out = tmp_path / "forced"
+    shutil.copytree(first_run, out)
+    (out / "summary.json").write_text('{"stale": true}')
+    (out / "results.nc").write_bytes(b"stale")
+    rc, _, stderr = run_main([*CLI_RUN, "--out", str(out), "--force"])
+    assert rc == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert (
+        summary["returns_mean"]
+        == json.loads((first_run / "summary.json").read_text())["returns_mean"]
+    )
+    np.testing.assert_array_equal(nc_returns(out)[0], nc_returns(first_run)[0])
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in first_run.iterdir())
+    assert hidden_files(out) == []
+
+
+def test_a_successful_run_leaves_no_temporary_files(first_run):
+    assert hidden_files(first_run) == []
+    assert sorted(p.name for p in first_run.iterdir()) == [
+        "learning_curve.png",
+        "results.nc",
+        "summary.json",
+    ]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=RunReached,
+    reason="measured: --out below an existing file passes the checks before the run; "
+    "out.mkdir then raises NotADirectoryError (a traceback) after compiling and running",
+)
+def test_out_below_a_file_is_status_2_before_running(tmp_path, monkeypatch):
+    (tmp_path / "file").write_text("keep")
+    monkeypatch.setattr(experiment, "run", _must_not_run)
+    rc, _, stderr = run_main(["run", NAME, "--out", str(tmp_path / "file" / "sub")])
+    assert rc == 2
+    assert_one_error_line(stderr)
