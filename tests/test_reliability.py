@@ -1,14 +1,17 @@
 """Reliability (issue "Reliability").
 
-1. Reproducibility: the same command gives the same numbers, and a seed gives the same numbers
-   alone (``--seeds 1 --seed s``) as inside a batch (``--seeds 4``), for every algorithm.
+1. Reproducibility: the same command gives the same numbers, and a seed gives bitwise the same
+   numbers alone (``--seeds 1 --seed s``) as inside a batch (``--seeds 4``), for every algorithm
+   (fixed micro-batches: each run is computed by the same code whatever runs beside it).
 2. Numerical robustness: the kernels (LLR, LSTD, RBF) under degenerate input, and whole tiny runs
-   under extreme but valid settings, give no NaN or Inf.
+   under extreme but valid settings (the ends of the schema's ranges), give no NaN or Inf.
 3. Validated configuration (hypothesis): values inside the schema's ranges are accepted (and a few
    of them run with finite returns); values outside, wrong types, unknown keys, K > N and wrong
    list lengths are refused by ``vgbp run`` with status 2, one line on stderr and nothing written.
-4. Files: results in ``--out`` are kept without ``--force`` and replaced with it, and a run leaves
-   no temporary file behind.
+   The strategies read the ranges from ``config.schema``; the float32-sensitive ranges themselves
+   (LLR ridges, ``critic.a0``, learning rates) are pinned by a test of their own.
+4. Files: results in ``--out`` are kept without ``--force`` and replaced with it, a run leaves no
+   temporary file behind, and an ``--out`` that cannot be a folder is refused before the run.
 
 What does not hold yet is marked ``xfail(strict=True)`` with what was measured, so that a fix
 shows up as an unexpected pass.
@@ -21,6 +24,7 @@ import functools
 import io
 import json
 import math
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -155,17 +159,18 @@ def test_a_seed_alone_equals_the_seed_in_a_batch_on_the_command_line(first_run, 
     batch, batch_seeds = nc_returns(first_run)
     np.testing.assert_array_equal(seeds, [2])
     np.testing.assert_array_equal(batch_seeds, [0, 1, 2, 3])
-    np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
+    np.testing.assert_array_equal(alone[0], batch[2])  # bitwise: fixed micro-batches
 
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_a_seed_alone_equals_the_seed_in_a_batch(name):
+    """Bitwise, every trial (the default micro-batch: see experiment.build)."""
     batch = experiment.run(tiny_config(name, {"seeds": 4, "seed": 0})).returns
     alone = experiment.run(tiny_config(name, {"seeds": 1, "seed": 2})).returns
     assert batch.shape == (4, TRIALS) and alone.shape == (1, TRIALS)
     assert np.all(np.isfinite(batch))
     assert len(np.unique(batch[:, 0])) == 4  # the seeds differ, so the comparison means something
-    np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
+    np.testing.assert_array_equal(alone[0], batch[2])
 
 
 MICRO_BATCH_REASON = (
@@ -177,7 +182,8 @@ MICRO_BATCH_REASON = (
     "MLAC's actor update pi(s) + alpha*g rounds once alone, twice in the batch; the reward "
     "-(q s s + p a a) and RBF features differ the same way; and llr.fit's neighbour means "
     "dx @ w, y @ w become [3,K]x[K] dots alone and [4,3,K]x[4,K] batched dots, summed in another "
-    "order. With --xla_cpu_max_isa=AVX (no FMA) all three algorithms agree bitwise over 3 trials"
+    "order. With --xla_cpu_max_isa=AVX (no FMA instructions) trial 3 differs by 6.0e-6 "
+    "(VGBP-LSTD) and 6.0e-8 (MLAC) only, and Sarsa agrees bitwise"
 )
 
 
@@ -304,12 +310,10 @@ TWO_SAMPLES = (
     np.array([3.128167, -0.8800235, 0.0], np.float32),
 )
 
-TINY_RIDGE_REASON = (
-    "rank-deficient neighbourhoods with a ridge far below float32's eps times the covariance: "
-    "the pivot of llr.spd_solve cancels to <= 0, is clamped to finfo.tiny, and its sqrt (1e-19) "
-    "divides; measured beta = +-inf/NaN at ridge 1e-12 for the two MLAC samples, |beta| = "
-    "6e29 at ridge 1e-10 for the collinear inputs (the schema accepts any ridge > 0)"
-)
+# The smallest valid LLR ridge (the schema's, 1e-8 for model, critic and actor). At 1e-9 the
+# collinear inputs gave |beta| = 1.4e7: in float32 the ridge was lost against offset variances of
+# 0.04-0.15 (measured), which is why the schema stops at 1e-8 (|beta| = 1.2 there).
+MIN_RIDGE = config.schema("pendulum", "mlac")["model.ridge"].lo
 
 
 def _collinear(rng):
@@ -323,19 +327,28 @@ def _collinear(rng):
     ("case", "ridge"),
     [
         ("two samples", 1e-6),
-        pytest.param(
-            "two samples", 1e-12, marks=pytest.mark.xfail(strict=True, reason=TINY_RIDGE_REASON)
-        ),
+        ("two samples", MIN_RIDGE),
         ("collinear", 1e-6),
-        pytest.param(
-            "collinear", 1e-10, marks=pytest.mark.xfail(strict=True, reason=TINY_RIDGE_REASON)
-        ),
+        ("collinear", MIN_RIDGE),
     ],
 )
 def test_llr_rank_deficient_fit_stays_bounded(case, ridge, rng):
+    """Two samples (a rank-one covariance) or collinear inputs, down to the smallest valid ridge:
+    the slopes stay finite and bounded (the pivot floor of llr.spd_solve)."""
+    config.load("pendulum-mlac", {"model.ridge": ridge})  # a valid ridge
     x, y, q = TWO_SAMPLES if case == "two samples" else _collinear(rng)
     beta = query(memory(x, y, slots=200), q=q, ridge=ridge)
     assert np.max(np.abs(beta)) < 1e3, beta
+
+
+@pytest.mark.parametrize("case", ["two samples", "collinear"])
+def test_llr_pivot_floor_keeps_a_ridgeless_fit_finite(case, rng):
+    """The kernel with no ridge at all (below anything the schema accepts): llr.spd_solve floors
+    each Cholesky pivot at eps^2 |a_jj| + tiny, so a pivot that cancels gives large but finite
+    slopes (measured 1.6e20 and 1.4e7; with a floor of finfo.tiny only, NaN and 6.3e29)."""
+    x, y, q = TWO_SAMPLES if case == "two samples" else _collinear(rng)
+    beta = query(memory(x, y, slots=200), q=q, ridge=0.0)  # finite (query asserts it)
+    assert np.max(np.abs(beta)) < 1e25, beta
 
 
 def collinear_features(rng, steps=100, p=12, eps=0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -374,39 +387,74 @@ def lstd_reference(feats, r, a0, trials=5, gamma=0.97, lam=0.3) -> np.ndarray:
     return np.linalg.solve(a, trials * e.T @ r.astype(np.float64))
 
 
+# The smallest valid critic.a0 (1e-4: A_0^-1 = I / a0 is carried in float32).
+MIN_A0 = config.schema("pendulum", "vgbp-lstd")["critic.a0"].lo
+
+
+def stationary_features(steps=100) -> tuple[np.ndarray, np.ndarray]:
+    """Every step at the hanging state: identical feature rows, the reward of that state."""
+    grid = rbf.make_grid([6, 6], [-np.pi, -25.0], [np.pi, 25.0], (True, False), jnp.float32)
+    phi = np.asarray(rbf.features(grid, jnp.asarray([-np.pi, 0.0], jnp.float32)))
+    return np.repeat(phi[None], steps + 1, axis=0), np.full(steps, -49.348, np.float32)
+
+
+def ill_conditioned(case: str, rng) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Features, rewards and lstd_trials' keywords of a case: (nearly) collinear features over 5
+    trials, or one trial spent at one state with gamma = 0 (explore.sigma = 0 keeps the pendulum
+    hanging at rest: every feature row the same, E^T D rank one)."""
+    if case == "stationary":
+        return (*stationary_features(), {"trials": 1, "gamma": 0.0})
+    eps = {"collinear": 0.0, "nearly-1e-6": 1e-6, "nearly-1e-3": 1e-3}[case]
+    return (*collinear_features(rng, eps=eps), {})
+
+
 @pytest.mark.parametrize("solver", lstd.SOLVERS)
-@pytest.mark.parametrize("eps", [0.0, 1e-6, 1e-3], ids=["collinear", "nearly-1e-6", "nearly-1e-3"])
-def test_lstd_with_an_ill_conditioned_a_stays_finite(solver, eps, rng):
-    assert config.load(NAME, {"critic.a0": 1e-8})["critic.a0"] == 1e-8  # the schema allows it
-    feats, r = collinear_features(rng, eps=eps)
-    state = lstd_trials(feats, r, 1e-8, solver)
+@pytest.mark.parametrize("case", ["collinear", "nearly-1e-6", "nearly-1e-3", "stationary"])
+def test_lstd_with_an_ill_conditioned_a_stays_finite(solver, case, rng):
+    """a0 at the smallest value the schema accepts (1e-4) and an A as ill-conditioned as the
+    features make it: every leaf of the LSTD state and V = phi theta stay finite."""
+    assert config.load(NAME, {"critic.a0": MIN_A0})["critic.a0"] == MIN_A0
+    feats, r, kwargs = ill_conditioned(case, rng)
+    state = lstd_trials(feats, r, MIN_A0, solver, **kwargs)
     for name, x in zip(state._fields, state, strict=True):
         assert np.all(np.isfinite(np.asarray(x))), name
     assert np.all(np.isfinite(feats[:-1] @ np.asarray(state.theta)))
 
 
 WOODBURY_REASON = (
-    "the Woodbury solver carries C = A^-1 = I / a0 in float32; for a0 = 1e-8 and collinear "
-    "features (cond(A) = 1.8e8) V = phi theta is off by a factor of 3 (relative error 3.0; "
-    "8.5e-4 at a0 = 1e-4, 1.2e-7 at 0.5), where the solve solver is within 6e-7"
+    "measured: one trial at one state with gamma = 0 and a0 = 1e-4 (the smallest valid a0): the "
+    "Woodbury solver gives V = -63.15 where float64 gives -49.35 (relative error 0.28; 0.21 at "
+    "a0 = 1e-3, 6e-6 at 0.5), the solve solver is within 7e-7. Woodbury carries C = A^-1 = "
+    "I / a0 = 1e4 I in float32 and subtracts from it, chunk by chunk, rank-20 corrections of "
+    "nearly its own size along the one feature direction, which cancel in float32 (for the "
+    "collinear features at a0 = 1e-4 it is within 7.9e-5)"
 )
 
 
 @pytest.mark.parametrize(
-    ("solver", "a0"),
+    ("case", "solver", "a0"),
     [
-        ("solve", 0.5),
-        ("woodbury", 0.5),
-        ("solve", 1e-8),
+        ("collinear", "solve", 0.5),
+        ("collinear", "woodbury", 0.5),
+        ("collinear", "solve", MIN_A0),
+        ("collinear", "woodbury", MIN_A0),
+        ("stationary", "solve", 0.5),
+        ("stationary", "woodbury", 0.5),
+        ("stationary", "solve", MIN_A0),
         pytest.param(
-            "woodbury", 1e-8, marks=pytest.mark.xfail(strict=True, reason=WOODBURY_REASON)
+            "stationary",
+            "woodbury",
+            MIN_A0,
+            marks=pytest.mark.xfail(strict=True, reason=WOODBURY_REASON),
         ),
     ],
 )
-def test_lstd_values_match_float64_for_an_ill_conditioned_a(solver, a0, rng):
-    feats, r = collinear_features(rng)
-    theta = np.asarray(lstd_trials(feats, r, a0, solver).theta)
-    v, v_ref = feats[:-1] @ theta, feats[:-1].astype(np.float64) @ lstd_reference(feats, r, a0)
+def test_lstd_values_match_float64_for_an_ill_conditioned_a(case, solver, a0, rng):
+    """V = phi theta within 1e-3 (relative to max |V|) of eqs. (36)-(39) in float64."""
+    feats, r, kwargs = ill_conditioned(case, rng)
+    theta = np.asarray(lstd_trials(feats, r, a0, solver, **kwargs).theta)
+    v_ref = feats[:-1].astype(np.float64) @ lstd_reference(feats, r, a0, **kwargs)
+    v = feats[:-1] @ theta
     assert np.max(np.abs(v - v_ref)) <= 1e-3 * np.max(np.abs(v_ref))
 
 
@@ -488,56 +536,79 @@ def run_rows(name: str, rows: list[dict]) -> tuple[np.ndarray, list[list[str]]]:
     return np.concatenate(returns), bad
 
 
-MLAC_RIDGE_REASON = (
-    "measured: MLAC with model.ridge <= 1e-12 gives NaN returns from trial 1 (1e-10 and above "
-    "finite). At step 1 the model holds two samples; the query at (s_1, a_1) returns "
-    "beta_a = -inf (see test_llr_rank_deficient_fit_stays_bounded), g = dV/ds beta_a = 0 * inf "
-    "= NaN, and the actor memory turns NaN"
-)
-A0_REASON = (
-    "measured: critic.a0 <= 1e-20 leaves critic.theta non-finite after 3 trials (float32 "
-    "A0^-1 = I / a0 overflows in the Woodbury products); a0 <= 1e-25 gives NaN returns within 6"
-)
+def range_lo(name: str, key: str) -> float:
+    return config.schema("pendulum", name.removeprefix("pendulum-"))[key].lo
 
-EXTREMES = {
-    "pendulum-vgbp-lstd": {
-        "lambda=0": {"critic.lambda": 0.0},
-        "lambda=1": {"critic.lambda": 1.0},
-        "sigma=0": {"explore.sigma": 0.0},
-        "gamma=0": {"gamma": 0.0},
-        "model.ridge=1e-30": {"model.ridge": 1e-30},
-        "a0=1e-8": {"critic.a0": 1e-8},
-        "a0=1e-30": {"critic.a0": 1e-30},
+
+def range_hi(name: str, key: str) -> float:
+    return config.schema("pendulum", name.removeprefix("pendulum-"))[key].hi
+
+
+def at_bounds(name: str, *keys: str, ends=("lo", "hi")) -> dict:
+    """``KEY=VALUE``: {KEY: VALUE} rows at the ends of the keys' (closed) ranges."""
+    rows = {}
+    for key in keys:
+        for end in ends:
+            value = (range_lo if end == "lo" else range_hi)(name, key)
+            rows[f"{key}={value:g}"] = {key: value}
+    return rows
+
+
+LSTD, LLR, MLAC, SARSA = (
+    "pendulum-vgbp-lstd",
+    "pendulum-vgbp-llr",
+    "pendulum-mlac",
+    "pendulum-sarsa",
+)
+COMMON = {
+    "lambda=0": {"critic.lambda": 0.0},
+    "lambda=1": {"critic.lambda": 1.0},
+    "sigma=0": {"explore.sigma": 0.0},
+    "gamma=0": {"gamma": 0.0},
+}
+EXTREMES = {  # ridges of 1e-9 and 1e3, a0 of 1e-4 and 1e6, learning rates of 10 (the schema's)
+    LSTD: {
+        **COMMON,
+        **at_bounds(LSTD, "model.ridge", "critic.a0"),
+        # found by hypothesis with a0 = 1e-7 (then valid): the pendulum never leaves the
+        # hanging state, every feature row is the same (see test_lstd_with_an_ill_...[stationary])
+        "sigma=0,gamma=0,a0=min": {
+            "explore.sigma": 0.0,
+            "gamma": 0.0,
+            "critic.a0": range_lo(LSTD, "critic.a0"),
+        },
     },
-    "pendulum-vgbp-llr": {
-        "lambda=0": {"critic.lambda": 0.0},
-        "lambda=1": {"critic.lambda": 1.0},
-        "sigma=0": {"explore.sigma": 0.0},
-        "gamma=0": {"gamma": 0.0},
-        "model.ridge=1e-30": {"model.ridge": 1e-30},
-        "critic.ridge=1e-30": {"critic.ridge": 1e-30},
+    LLR: {
+        **COMMON,
+        **at_bounds(LLR, "model.ridge", ends=("lo",)),
+        **at_bounds(LLR, "critic.ridge"),
+        **at_bounds(LLR, "critic.alpha", ends=("hi",)),
     },
-    "pendulum-mlac": {
-        "lambda=0": {"critic.lambda": 0.0},
-        "lambda=1": {"critic.lambda": 1.0},
-        "sigma=0": {"explore.sigma": 0.0},
-        "gamma=0": {"gamma": 0.0},
-        "model.ridge=1e-8": {"model.ridge": 1e-8},
-        "model.ridge=1e-30": {"model.ridge": 1e-30},
-        "critic.ridge=1e-30": {"critic.ridge": 1e-30},
-        "actor.ridge=1e-30": {"actor.ridge": 1e-30},
+    MLAC: {
+        **COMMON,
+        **at_bounds(MLAC, "model.ridge", "critic.ridge", "actor.ridge", ends=("lo",)),
+        **at_bounds(MLAC, "critic.alpha", "actor.alpha", ends=("hi",)),
     },
-    "pendulum-sarsa": {
+    SARSA: {
         "lambda=0": {"critic.lambda": 0.0},
         "lambda=1": {"critic.lambda": 1.0},
         "gamma=0": {"gamma": 0.0},
         "greedy": {"explore.epsilon_min": 0.0, "explore.epsilon_decay": 0.0},
         "random": {"explore.epsilon_min": 1.0},
+        **at_bounds(SARSA, "critic.alpha", ends=("hi",)),
     },
 }
+ALPHA_REASON = (
+    "measured (tiny settings, 3 trials, seed 0): critic.alpha = 10, the largest the schema "
+    "accepts, gives NaN returns from trial 2 for VGBP-LLR and MLAC (critic, actor and model "
+    "memories NaN) and a non-finite Sarsa theta after trial 3 (its returns still finite); "
+    "critic.alpha = 5 and below is finite for all three, and MLAC's actor.alpha = 10 too. The TD "
+    "step alpha * delta likely overshoots, growing the values until they overflow"
+)
 KNOWN = {
-    ("pendulum-mlac", "model.ridge=1e-30"): MLAC_RIDGE_REASON,
-    ("pendulum-vgbp-lstd", "a0=1e-30"): A0_REASON,
+    (LLR, "critic.alpha=10"): ALPHA_REASON,
+    (MLAC, "critic.alpha=10"): ALPHA_REASON,
+    (SARSA, "critic.alpha=10"): ALPHA_REASON,
 }
 
 
@@ -590,31 +661,73 @@ def floats_in(lo=None, hi=None, *, lo_open=False, hi_open=False):
 
 
 def log_uniform(lo: float, hi: float):
-    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0**e))
+    """Floats spread evenly over the decades of [lo, hi] (clamped: 10**log10(lo) may round)."""
+    exponents = st.floats(math.log10(lo), math.log10(hi))
+    return exponents.map(lambda e: min(max(float(10.0**e), lo), hi))
 
 
-POSITIVE = floats_in(0.0, lo_open=True)
-NONNEGATIVE = floats_in(0.0)
-VALID = {  # keys of pendulum-vgbp-lstd, static and traced, with values inside their ranges
-    "gamma": floats_in(0.0, 1.0, hi_open=True),
-    "critic.lambda": floats_in(0.0, 1.0),
-    "critic.a0": POSITIVE,
-    "critic.solver": st.sampled_from(lstd.SOLVERS),
-    "explore.sigma": NONNEGATIVE,
-    "explore.every": st.integers(1, 1_000_000),
-    "model.ridge": POSITIVE,
-    "model.scaling": st.lists(NONNEGATIVE, min_size=3, max_size=3),
-    "model.replace": st.sampled_from(llr.REPLACEMENT_RULES),
-    "model.query_action": st.sampled_from(["zero", "previous"]),
-    "env.dt": POSITIVE,
-    "env.a_max": POSITIVE,
-    "env.q": st.lists(NONNEGATIVE, min_size=2, max_size=2),
-    "env.substeps": st.integers(1, 1000),
-    "env.steps": st.integers(1, 100_000),
-    "trials": st.integers(1, 1_000_000),
-    "seeds": st.integers(1, 1_000_000),
-    "seed": st.integers(0, 2**31 - 1),
+SCHEMA = config.schema("pendulum", "vgbp-lstd")
+SCHEMAS = {
+    name: config.schema("pendulum", name.removeprefix("pendulum-")) for name in (NAME, *BASELINES)
 }
+
+
+RIDGES = [
+    (LSTD, "model.ridge"),
+    (LLR, "model.ridge"),
+    (LLR, "critic.ridge"),
+    (MLAC, "model.ridge"),
+    (MLAC, "critic.ridge"),
+    (MLAC, "actor.ridge"),
+]
+RATE_KEYS = [
+    (LLR, "critic.alpha"),
+    (MLAC, "critic.alpha"),
+    (MLAC, "actor.alpha"),
+    (SARSA, "critic.alpha"),
+]
+
+
+def in_range(key: str, schema: dict | None = None):
+    """Valid values of a setting, from its schema entry: its choices, or its kind and range (a
+    list as long as the default). A float range with positive ends is sampled over its decades
+    too: the small ridges and a0 are where float32 breaks down."""
+    s = (schema or SCHEMA)[key]
+    if s.choices is not None:
+        return st.sampled_from(s.choices)
+    kind = s.kind.removesuffix("[]")
+    if kind == "int":
+        item = st.integers(s.lo, s.hi)
+    else:
+        item = floats_in(s.lo, s.hi, lo_open=s.lo_open, hi_open=s.hi_open)
+        if s.lo is not None and s.lo > 0 and s.hi is not None:
+            item = st.one_of(item, log_uniform(s.lo, s.hi))
+    if s.kind.endswith("[]"):
+        return st.lists(item, min_size=len(s.default), max_size=len(s.default))
+    return item
+
+
+VALID_KEYS = (  # keys of pendulum-vgbp-lstd, static and traced
+    "gamma",
+    "critic.lambda",
+    "critic.a0",
+    "critic.solver",
+    "explore.sigma",
+    "explore.every",
+    "model.ridge",
+    "model.scaling",
+    "model.replace",
+    "model.query_action",
+    "env.dt",
+    "env.a_max",
+    "env.q",
+    "env.substeps",
+    "env.steps",
+    "trials",
+    "seeds",
+    "seed",
+)  # (not devices: critic.solver = solve refuses devices > 1)
+VALID = {key: in_range(key) for key in VALID_KEYS}
 
 
 @st.composite
@@ -642,17 +755,67 @@ def test_valid_overrides_are_accepted(overrides):
     assert config.load(NAME, parsed) == cfg
 
 
-TRACED = {  # traced keys only: every example runs on one compiled program
-    "gamma": floats_in(0.0, 1.0, hi_open=True),
-    "critic.lambda": floats_in(0.0, 1.0),
-    "explore.sigma": floats_in(0.0, 10.0),
-    "explore.every": st.integers(1, 200),
-    "critic.a0": log_uniform(1e-8, 1e8),
-    "model.ridge": log_uniform(1e-8, 1.0),
+BASELINE_KEYS = [*RATE_KEYS, *[(name, key) for name, key in RIDGES if name != LSTD]]
+RATES = {  # the baselines' learning rates and LLR ridges, by experiment
+    name: {key: in_range(key, SCHEMAS[name]) for n, key in BASELINE_KEYS if n == name}
+    for name in dict.fromkeys(n for n, _ in BASELINE_KEYS)
 }
 
 
-@hypothesis.settings(max_examples=5, deadline=None)
+@hypothesis.settings(max_examples=30, deadline=None)
+@hypothesis.given(
+    st.sampled_from(sorted(RATES)).flatmap(
+        lambda name: st.tuples(st.just(name), st.fixed_dictionaries({}, optional=RATES[name]))
+    )
+)
+def test_valid_rates_and_ridges_of_the_baselines_are_accepted(case):
+    name, overrides = case
+    cfg = config.load(name, overrides)
+    for key, value in overrides.items():
+        assert cfg[key] == value, key
+
+
+# The ranges float32 sets (config.py): every LLR ridge in [1e-8, 1e3], critic.a0 in [0.01, 1e6]
+# (A_0^-1 is carried in float32), the learning rates in (0, 10]. Pinned here: the strategies
+# above and below read the schema, so they follow it wherever it goes.
+PINNED = [
+    *[(name, key, 1e-8, 1e3, False) for name, key in RIDGES],
+    (LSTD, "critic.a0", 0.01, 1e6, False),
+    *[(name, key, 0.0, 2.0, True) for name, key in RATE_KEYS],
+]
+
+
+@pytest.mark.parametrize(
+    ("name", "key", "lo", "hi", "lo_open"),
+    PINNED,
+    ids=[f"{n.removeprefix('pendulum-')}-{k}" for n, k, *_ in PINNED],
+)
+def test_the_float32_sensitive_ranges(name, key, lo, hi, lo_open):
+    """The schema's range, and config.load at its edges: lo (unless open) and hi accepted, the
+    next floats beyond them refused."""
+    s = SCHEMAS[name][key]
+    assert (s.lo, s.hi, s.lo_open, s.hi_open) == (lo, hi, lo_open, False)
+    if not lo_open:
+        assert config.load(name, {key: lo})[key] == lo
+    assert config.load(name, {key: hi})[key] == hi
+    for bad in (lo if lo_open else math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf)):
+        with pytest.raises(config.ConfigError, match=key.replace(".", r"\.")):
+            config.load(name, {key: bad})
+
+
+# Traced keys only: every example runs on one compiled program. critic.a0 and model.ridge over
+# their whole ranges (by decade); explore.sigma and explore.every capped to keep a run sensible.
+TRACED = {
+    "gamma": in_range("gamma"),
+    "critic.lambda": in_range("critic.lambda"),
+    "explore.sigma": floats_in(0.0, 10.0),
+    "explore.every": st.integers(1, 200),
+    "critic.a0": log_uniform(SCHEMA["critic.a0"].lo, SCHEMA["critic.a0"].hi),
+    "model.ridge": log_uniform(SCHEMA["model.ridge"].lo, SCHEMA["model.ridge"].hi),
+}
+
+
+@hypothesis.settings(max_examples=20, deadline=None)
 @hypothesis.given(st.fixed_dictionaries({}, optional=TRACED))
 def test_valid_traced_settings_run_with_finite_returns(overrides):
     returns, bad = run_rows(NAME, [{**overrides, "seed": 0}, {**overrides, "seed": 1}])
@@ -660,27 +823,38 @@ def test_valid_traced_settings_run_with_finite_returns(overrides):
     assert not any(bad), bad
 
 
-SCHEMA = config.schema("pendulum", "vgbp-lstd")
-FLOAT_RANGES = {  # key: (lo, hi, lo_open, hi_open), as in the schema
-    "gamma": (0.0, 1.0, False, True),
-    "critic.lambda": (0.0, 1.0, False, False),
-    "explore.sigma": (0.0, None, False, False),
-    "critic.a0": (0.0, None, True, False),
-    "model.ridge": (0.0, None, True, False),
-    "env.dt": (0.0, None, True, False),
-    "env.a_max": (0.0, None, True, False),
-    "env.damping": (0.0, None, False, False),
-}
-INT_RANGES = {
-    "explore.every": (1, 1_000_000),
-    "model.memory": (1, 10_000_000),
-    "model.neighbours": (1, 10_000_000),
-    "env.steps": (1, 100_000),
-    "env.substeps": (1, 1000),
-    "seeds": (1, 1_000_000),
-    "trials": (1, 1_000_000),
-    "seed": (0, 2**31 - 1),
-}
+FLOAT_KEYS = [  # (experiment, key): the bounded float settings the invalid strategies pick from
+    *[
+        (NAME, k)
+        for k in (
+            "gamma",
+            "critic.lambda",
+            "explore.sigma",
+            "critic.a0",
+            "model.ridge",
+            "env.dt",
+            "env.a_max",
+            "env.damping",
+        )
+    ],
+    ("pendulum-vgbp-llr", "critic.ridge"),
+    ("pendulum-vgbp-llr", "critic.alpha"),
+    ("pendulum-mlac", "actor.ridge"),
+    ("pendulum-mlac", "actor.alpha"),
+    ("pendulum-sarsa", "critic.alpha"),
+]
+INT_KEYS = [
+    "explore.every",
+    "model.memory",
+    "model.neighbours",
+    "env.steps",
+    "env.substeps",
+    "seeds",
+    "trials",
+    "seed",
+    "devices",
+    "micro_batch",
+]
 LIST_LENGTHS = {  # key: (length, a valid element)
     "model.scaling": (3, 1.0),
     "critic.rbf.counts": (2, 6),
@@ -695,36 +869,34 @@ NOT_A_LIST = ["1.0", "3", '"a"', "true", "{ a = 1 }"]
 NOT_A_STR = ["1", "2.5", "true", "[1]"]
 
 
-def _check_range(key: str) -> None:  # the table above is the schema's
-    s = SCHEMA[key]
-    lo, hi, lo_open, hi_open = FLOAT_RANGES[key]
-    assert (s.lo, s.hi, s.lo_open, s.hi_open) == (lo, hi, lo_open, hi_open), key
-
-
 @st.composite
 def out_of_range_float(draw):
-    key = draw(st.sampled_from(sorted(FLOAT_RANGES)))
-    lo, hi, lo_open, hi_open = FLOAT_RANGES[key]
-    below = floats_in(hi=lo).filter(lambda v: v < lo or (lo_open and v == lo))
+    name, key = draw(st.sampled_from(FLOAT_KEYS))
+    s = SCHEMAS[name][key]
+    below = floats_in(hi=s.lo).filter(lambda v: v < s.lo or (s.lo_open and v == s.lo))
+    if s.lo > 0:  # just below a positive bound too (1e-12 for a ridge, 1e-8 for a0)
+        below = st.one_of(below, log_uniform(s.lo * 1e-6, s.lo).filter(lambda v: v < s.lo))
     above = (
-        floats_in(lo=hi).filter(lambda v: v > hi or (hi_open and v == hi))
-        if hi is not None
+        floats_in(lo=s.hi).filter(lambda v: v > s.hi or (s.hi_open and v == s.hi))
+        if s.hi is not None
         else below
     )
-    return NAME, [f"{key}={draw(st.one_of(below, above))!r}"]
+    if s.hi is not None and s.hi > 0:  # just above (100 for a learning rate)
+        above = st.one_of(above, log_uniform(s.hi, s.hi * 1e6).filter(lambda v: v > s.hi))
+    return name, [f"{key}={draw(st.one_of(below, above))!r}"]
 
 
 @st.composite
 def non_finite(draw):
-    key = draw(st.sampled_from([*FLOAT_RANGES, "model.scaling"]))
+    name, key = draw(st.sampled_from([*FLOAT_KEYS, (NAME, "model.scaling")]))
     value = draw(st.sampled_from(["nan", "inf", "-inf", "+inf", "-nan"]))
-    return NAME, [f"{key}=[1.0, {value}, 1.0]" if key == "model.scaling" else f"{key}={value}"]
+    return name, [f"{key}=[1.0, {value}, 1.0]" if key == "model.scaling" else f"{key}={value}"]
 
 
 @st.composite
 def out_of_range_int(draw):
-    key = draw(st.sampled_from(sorted(INT_RANGES)))
-    lo, hi = INT_RANGES[key]
+    key = draw(st.sampled_from(INT_KEYS))
+    lo, hi = SCHEMA[key].lo, SCHEMA[key].hi
     value = draw(st.one_of(st.integers(max_value=lo - 1), st.integers(min_value=hi + 1)))
     return NAME, [f"{key}={value}"]
 
@@ -733,13 +905,10 @@ def out_of_range_int(draw):
 def wrong_type(draw):
     kind = draw(st.sampled_from(["float", "int", "list", "str"]))
     if kind == "float":
-        return NAME, [
-            f"{draw(st.sampled_from(sorted(FLOAT_RANGES)))}={draw(st.sampled_from(NOT_A_NUMBER))}"
-        ]
+        name, key = draw(st.sampled_from(FLOAT_KEYS))
+        return name, [f"{key}={draw(st.sampled_from(NOT_A_NUMBER))}"]
     if kind == "int":
-        return NAME, [
-            f"{draw(st.sampled_from(sorted(INT_RANGES)))}={draw(st.sampled_from(NOT_AN_INT))}"
-        ]
+        return NAME, [f"{draw(st.sampled_from(INT_KEYS))}={draw(st.sampled_from(NOT_AN_INT))}"]
     if kind == "list":
         key = draw(st.sampled_from(sorted(LIST_LENGTHS)))
         n, item = LIST_LENGTHS[key]
@@ -819,19 +988,21 @@ def _must_not_run(cfg, **kwargs):
 
 
 def test_the_invalid_strategies_match_the_schema():
-    for key in FLOAT_RANGES:
-        _check_range(key)
-    for key, (lo, hi) in INT_RANGES.items():
-        assert (SCHEMA[key].lo, SCHEMA[key].hi) == (lo, hi), key
+    """Every key the strategies pick exists with the kind they assume and a range to leave (the
+    ranges themselves are read from the schema); the list lengths are the defaults'."""
+    for name, key in FLOAT_KEYS:
+        s = SCHEMAS[name][key]
+        assert s.kind == "float" and s.lo is not None and s.choices is None, (name, key)
+    for key in INT_KEYS:
+        s = SCHEMA[key]
+        assert s.kind == "int" and s.lo is not None and s.hi is not None, key
     cfg = config.load(NAME)
     for key, (n, _) in LIST_LENGTHS.items():
         assert len(cfg[key]) == n, key
 
 
-@hypothesis.settings(max_examples=150, deadline=None)
-@hypothesis.given(INVALID)
-def test_invalid_overrides_exit_2_with_one_line_and_write_nothing(case):
-    name, sets = case
+def assert_refused(name: str, sets: list[str]) -> None:
+    """``vgbp run NAME --set ...`` exits 2 with one line, before the run, writing nothing."""
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         mp.setattr(experiment, "run", _must_not_run)
         out = Path(tmp) / "out"
@@ -846,17 +1017,63 @@ def test_invalid_overrides_exit_2_with_one_line_and_write_nothing(case):
         assert sorted(p.name for p in Path(tmp).iterdir()) == ["out"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RunReached,
-    reason="measured: --devices (default 0) always replaces --set devices=..., so "
-    "--set devices=-1 is never validated and the run goes ahead",
+@hypothesis.settings(max_examples=150, deadline=None)
+@hypothesis.given(INVALID)
+def test_invalid_overrides_exit_2_with_one_line_and_write_nothing(case):
+    assert_refused(*case)
+
+
+@pytest.mark.parametrize(
+    ("name", "key", "value"),
+    [
+        (NAME, "model.ridge", 1e-12),
+        ("pendulum-vgbp-llr", "critic.ridge", 1e-12),
+        ("pendulum-mlac", "model.ridge", 1e-30),
+        ("pendulum-mlac", "actor.ridge", 1e-12),
+        (NAME, "model.ridge", 1e4),
+        (NAME, "critic.a0", 1e-8),
+        (NAME, "critic.a0", 1e-30),
+        (NAME, "critic.a0", 1e7),
+        ("pendulum-sarsa", "critic.alpha", 100.0),
+        ("pendulum-mlac", "actor.alpha", 100.0),
+        ("pendulum-vgbp-llr", "critic.alpha", 0.0),
+    ],
 )
+def test_settings_beyond_float32s_ranges_are_refused(name, key, value):
+    """The values the extreme-settings tests used to run (ridges of 1e-12, a0 of 1e-8) and a
+    learning rate of 100: refused, status 2 and one line, before anything runs."""
+    assert_refused(name, [f"{key}={value!r}"])
+
+
 def test_set_devices_is_validated(tmp_path, monkeypatch):
     monkeypatch.setattr(experiment, "run", _must_not_run)
     rc, _, stderr = run_main(["run", NAME, "--set", "devices=-1", "--out", str(tmp_path / "o")])
     assert rc == 2
     assert_one_error_line(stderr)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "devices"),
+    [
+        ([], 0),  # the command line's default: every core
+        (["--set", "devices=1"], 1),
+        (["--set", "devices=2"], 2),
+        (["--devices", "1", "--set", "devices=2"], 1),  # the flag wins
+    ],
+    ids=["default", "set-1", "set-2", "flag-over-set"],
+)
+def test_set_devices_is_honoured(args, devices, tmp_path, monkeypatch):
+    seen = []
+
+    def capture(cfg, **kwargs):
+        seen.append(cfg["devices"])
+        raise RunReached
+
+    monkeypatch.setattr(experiment, "run", capture)
+    with pytest.raises(RunReached):
+        run_main(["run", NAME, "--no-progress", *args, "--out", str(tmp_path / "o")])
+    assert seen == [devices]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -900,15 +1117,29 @@ def test_a_successful_run_leaves_no_temporary_files(first_run):
     ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RunReached,
-    reason="measured: --out below an existing file passes the checks before the run; "
-    "out.mkdir then raises NotADirectoryError (a traceback) after compiling and running",
-)
-def test_out_below_a_file_is_status_2_before_running(tmp_path, monkeypatch):
+@pytest.mark.parametrize("below", ["file/sub", "file/sub/deeper"])
+def test_out_below_a_file_is_status_2_before_running(below, tmp_path, monkeypatch):
+    """--out below an existing file: one line, status 2, before the run; the file is kept."""
     (tmp_path / "file").write_text("keep")
     monkeypatch.setattr(experiment, "run", _must_not_run)
-    rc, _, stderr = run_main(["run", NAME, "--out", str(tmp_path / "file" / "sub")])
+    rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(tmp_path / below)])
     assert rc == 2
     assert_one_error_line(stderr)
+    assert stdout == ""
+    assert (tmp_path / "file").read_text() == "keep"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into any folder")
+def test_out_in_an_unwritable_folder_is_status_2_before_running(tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    monkeypatch.setattr(experiment, "run", _must_not_run)
+    try:
+        rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(locked / "o")])
+    finally:
+        locked.chmod(0o700)
+    assert rc == 2
+    assert_one_error_line(stderr)
+    assert stdout == ""
+    assert list(locked.iterdir()) == []

@@ -77,7 +77,8 @@ def test_terminal_init_gives_known_terminal_states_a_low_value():
 
     for solver in ("woodbury", "solve"):
         cfg = config.load(
-            "manipulator-vgbp-lstd", {"critic.terminal_init": True, "critic.solver": solver}
+            "manipulator-vgbp-lstd",
+            {"critic.terminal_init": True, "critic.solver": solver, "critic.terminal_weight": 1.0},
         )
         static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
         env, _ = envs.make("manipulator")

@@ -67,7 +67,7 @@ def add_devices_argument(parser: argparse.ArgumentParser, what: str = "seeds") -
     parser.add_argument(
         "--devices",
         type=_nonnegative_int,
-        default=0,
+        default=None,
         metavar="D",
         help=f"devices that share the {what}; on a CPU, D host devices (default 0: one per core)",
     )
@@ -164,7 +164,7 @@ def cmd_plot(args) -> int:
 def cmd_sweep(args) -> int:
     from vgbp_jax import sweep as sweeps
 
-    spec = sweeps.load(args.sweep, devices=args.devices, memory_gb=args.memory_gb)
+    spec = sweeps.load(args.sweep, devices=args.devices or 0, memory_gb=args.memory_gb)
     out = args.out or Path("runs") / spec.name
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
@@ -231,6 +231,7 @@ def cmd_sweep(args) -> int:
 def cmd_bench(args) -> int:
     from vgbp_jax import bench
 
+    args.devices = args.devices or 0
     return bench.main(args)
 
 
@@ -255,12 +256,18 @@ def _run_config(args) -> dict:
     for key in ("seeds", "seed", "trials", "devices"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
+    overrides.setdefault("devices", 0)  # the command line's default: every core (--set may say)
     return config.load(args.experiment, overrides)
 
 
 def _check_out(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
+    parent = out
+    while not parent.exists():  # the nearest existing ancestor must be a writable folder
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise UsageError(f"--out {out}: {parent} is not a writable directory")
     if out.is_dir() and (out / "summary.json").exists() and not force:
         raise UsageError(f"{out} already holds results; pass --force to overwrite them")
 
@@ -415,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
         return _usage_error(exc)
-    host_devices(getattr(args, "devices", 1))
+    host_devices(getattr(args, "devices", None) or 0)
     from vgbp_jax import config  # imports JAX: after the device flag is set
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)

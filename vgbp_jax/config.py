@@ -128,7 +128,10 @@ def _rate_settings(prefix: str, alpha: float) -> dict[str, Setting]:
     (agents/rates.py): constant ``alpha``, or a polynomial decay from ``alpha`` to
     ``alpha * schedule_end`` over ``schedule_steps`` updates."""
     return {
-        f"{prefix}.alpha": Setting("float", alpha, **POSITIVE, doc="learning rate"),
+        # Up to 2: the TD learners diverge to NaN at 10 (measured; the paper uses 0.04 to 0.5)
+        f"{prefix}.alpha": Setting(
+            "float", alpha, lo=0.0, lo_open=True, hi=2.0, doc="learning rate"
+        ),
         f"{prefix}.schedule": Setting(
             "str", "constant", static=True, choices=RATE_SCHEDULES, doc="learning-rate schedule"
         ),
@@ -161,7 +164,9 @@ def _llr_settings(
             "int", neighbours, static=True, lo=1, hi=10_000_000, doc="K"
         ),
         f"{prefix}.scaling": Setting("float[]", scaling, **NONNEGATIVE, doc="diag(W)"),
-        f"{prefix}.ridge": Setting("float", ridge, **POSITIVE),
+        # Not below 1e-8: a smaller ridge is lost in float32 against the offset variance (slopes
+        # of 1e7 for collinear neighbours at 1e-9, 1.2 at 1e-8; measured)
+        f"{prefix}.ridge": Setting("float", ridge, lo=1e-8, hi=1e3),
         f"{prefix}.replace": Setting("str", replace, static=True, choices=REPLACEMENT_RULES),
     }
 
@@ -206,13 +211,18 @@ def _lstd_critic() -> dict[str, Setting]:
     """The RBF critic with LSTD(lambda), eqs. (23)-(25), (36)-(39)."""
     return {
         "critic.lambda": Setting("float", 0.3, lo=0.0, hi=1.0, doc="trace decay"),
-        "critic.a0": Setting("float", 0.5, **POSITIVE, doc="A_0 = a0 I"),
+        # Not below 0.01: A_0^-1 = I / a0 is carried in float32, and the Woodbury update loses
+        # accuracy as a0 shrinks (a value off by 28% at 1e-4, 21% at 1e-3 in a degenerate trial;
+        # singular below 1e-7; measured)
+        "critic.a0": Setting("float", 0.5, lo=0.01, hi=1e6, doc="A_0 = a0 I"),
         "critic.solver": Setting("str", "woodbury", static=True, choices=SOLVERS),
         "critic.terminal_init": Setting(
             "bool", False, static=True, doc="start with a low value at known terminal states"
         ),
+        # 0.01: measured best of 1, 0.1, 0.01 on the manipulator (1 and 0.1 trap the arm short of
+        # the centre, where the prior's slope meets the optimistic interior)
         "critic.terminal_weight": Setting(
-            "float", 1.0, **POSITIVE, doc="visits the terminal-state prior is worth"
+            "float", 0.01, **POSITIVE, doc="visits the terminal-state prior is worth"
         ),
         **_timing("trial"),
         **_rbf_settings(),

@@ -7,8 +7,9 @@ computation, but with the run axis inside, the per-trial progress callback fires
 for the whole batch, not once per run.
 
 Randomness: run ``seed`` gets the key ``fold_in(PRNGKey(0), seed)``; everything it draws derives
-from that key alone, whatever else runs beside it. (Its results agree alone and in a batch to
-rounding only: XLA's batched linear algebra rounds differently for different batch sizes.)
+from that key alone, whatever else runs beside it, and it is computed by the same code whatever
+else runs beside it (fixed micro-batches, one single-device program per device: see ``build``),
+so its numbers are bitwise the same alone, in a batch, in a sweep or on several devices.
 """
 
 from __future__ import annotations
@@ -110,8 +111,9 @@ def build(
     compiles the program without any callback.
 
     Runs are computed in micro-batches of ``static["micro_batch"]`` runs (0: all of a device's
-    runs at once), one after another with ``lax.map``. XLA:CPU rounds some short reductions
-    differently for different batch shapes, and a learning run amplifies rounding; with a fixed
+    runs at once), one after another with ``lax.map``. XLA:CPU fuses and orders some operations
+    differently for different batch shapes (fused multiply-adds inside a fusion, the order of
+    short sums and dots: measured), and a learning run amplifies rounding; with a fixed
     micro-batch every run is computed by the same code whatever else runs beside it, so a seed
     gives the same numbers alone, in a batch of 20, in a sweep or on several devices (measured
     bitwise; see the README). The number of runs must be a multiple of the micro-batch and the

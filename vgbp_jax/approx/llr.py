@@ -108,7 +108,10 @@ def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n m"]) -> Float[Array, "n
     chol = [[None] * n for _ in range(n)]
     for j in range(n):
         diag = a[j, j] - sum(chol[j][k] ** 2 for k in range(j))
-        chol[j][j] = jnp.sqrt(jnp.maximum(diag, jnp.finfo(a.dtype).tiny))
+        # The pivot floored relative to the diagonal (eps^2 |a_jj|): a pivot cancelled to nothing
+        # would give 1/sqrt(tiny) ~ 1e19 and infinite slopes (measured with a ridge of 1e-12).
+        floor = jnp.finfo(a.dtype).eps ** 2 * jnp.abs(a[j, j]) + jnp.finfo(a.dtype).tiny
+        chol[j][j] = jnp.sqrt(jnp.maximum(diag, floor))
         for i in range(j + 1, n):
             chol[i][j] = (a[i, j] - sum(chol[i][k] * chol[j][k] for k in range(j))) / chol[j][j]
     z = [None] * n
