@@ -97,10 +97,10 @@ def test_progress_counts_every_micro_batch():
 def test_a_seed_gives_the_same_numbers_alone_in_a_batch_and_on_two_devices():
     """DESIGN.md: the same seed gives the same numbers alone, in a batch of 20 or on several
     devices. Bitwise, thanks to the fixed micro-batch (experiment.build)."""
-    base = {**TINY, "trials": 4}
-    alone = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 1, "seed": 13}))
+    base = {**TINY, "trials": 10}
+    alone = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 1, "seed": 3}))
     batch = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 20, "devices": 2}))
-    np.testing.assert_array_equal(alone.returns[0], batch.returns[13])
+    np.testing.assert_array_equal(alone.returns[0], batch.returns[3])  # all 10 trials
     one = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 20, "devices": 1}))
     np.testing.assert_array_equal(one.returns, batch.returns)
 

@@ -1017,7 +1017,7 @@ def assert_refused(name: str, sets: list[str]) -> None:
         assert sorted(p.name for p in Path(tmp).iterdir()) == ["out"]
 
 
-@hypothesis.settings(max_examples=150, deadline=None)
+@hypothesis.settings(max_examples=250, deadline=None)
 @hypothesis.given(INVALID)
 def test_invalid_overrides_exit_2_with_one_line_and_write_nothing(case):
     assert_refused(*case)
