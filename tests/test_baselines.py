@@ -138,8 +138,8 @@ def test_mlac_actor_step_matches_eqs_18_19(x64, rng):
             "critic.memory": 300,
             "model.memory": 300,
             "actor.memory": n_actor,
-            "critic.ridge": 1e-9,
-            "model.ridge": 1e-9,
+            "critic.ridge": 1e-8,
+            "model.ridge": 1e-8,
         },
     )
     c = np.array([[30.0, -4.0]])  # dV/ds of the critic
@@ -179,7 +179,8 @@ def test_mlac_actor_step_matches_eqs_18_19(x64, rng):
     want[n_actor - 10] = np.clip(pi_s + alpha_a * g, -3, 3)
     got = np.asarray(state2.actor.memory.y[0])
     assert float(state1.actor.action[0]) == pytest.approx(pi_s, rel=1e-6)
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+    # (1e-5: the smallest valid ridges, 1e-8, bias the affine fits that little)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     assert np.sum(got != np.concatenate([a_stored, np.zeros(10)])) == k_a + 1
 
 

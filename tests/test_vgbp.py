@@ -255,7 +255,7 @@ def test_agent_greedy_uses_the_model_action_jacobian(x64):
     """With a model memory of an affine system, beta^P_a is its action column and the greedy
     action is eq. (42) with dV/ds of the RBF critic."""
     # a negligible ridge, so that the LLR fit of the affine data is exact
-    _, agent, hp = agent_setup(jnp.float64, **{"model.ridge": 1e-12})
+    _, agent, hp = agent_setup(jnp.float64, **{"model.ridge": 1e-8})
     state = agent.init(jax.random.PRNGKey(0), hp)
     rng = np.random.default_rng(6)
     theta = rng.normal(size=36) * 100
@@ -325,7 +325,7 @@ def test_agent_queries_the_model_at_the_configured_action(query_action, x64):
     thetas, vels, acts = [0.2, 0.3, 0.4], [0.0, 1.0, 2.0], np.linspace(-3, 3, 25)
     x = np.array(list(itertools.product(thetas, vels, acts)))
     y = np.stack([np.zeros(len(x)), 0.4 * x[:, 2] ** 2], axis=1)
-    overrides = {"model.memory": len(x), "model.neighbours": 27, "model.ridge": 1e-12}
+    overrides = {"model.memory": len(x), "model.neighbours": 27, "model.ridge": 1e-8}
     _, agent, hp = agent_setup(jnp.float64, **overrides, **{"model.query_action": query_action})
     state = agent.init(jax.random.PRNGKey(0), hp)
     s = np.array([0.3, 1.0])
