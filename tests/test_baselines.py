@@ -22,7 +22,7 @@ PERIODIC = np.array([True, False])
 
 def setup(name, dtype=jnp.float64, **overrides):
     cfg = config.load(name, overrides)
-    static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+    static = config.static_settings(cfg)
     env, _ = envs.make("pendulum")
     agent = agents.make(static, env)
     hp = config.traced_part(cfg, dtype)

@@ -118,7 +118,7 @@ def test_one_run_traces_and_compiles_the_program_once(monkeypatch, devices):
 def _tiny() -> tuple[dict, dict]:
     """The tiny configuration (one device) and its static settings, as ``run`` makes them."""
     cfg = config.load(NAME, {**TINY, "devices": 1})
-    static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+    static = config.static_settings(cfg)
     return cfg, static
 
 

@@ -283,7 +283,7 @@ def test_agent_policy_matches_the_jax_agent_x64(x64):
     for _ in range(3):
         ref.run_trial(agent, rng)
     cfg = config.load("pendulum-vgbp-lstd")
-    static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+    static = config.static_settings(cfg)
     env, _ = envs.make("pendulum")
     jagent = agents.make(static, env)
     hp = config.traced_part(cfg, F64)

@@ -80,7 +80,7 @@ def test_terminal_init_gives_known_terminal_states_a_low_value():
             "manipulator-vgbp-lstd",
             {"critic.terminal_init": True, "critic.solver": solver, "critic.terminal_weight": 1.0},
         )
-        static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+        static = config.static_settings(cfg)
         env, _ = envs.make("manipulator")
         agent = agents.make(static, env)
         hp = config.traced_part(cfg)

@@ -192,7 +192,7 @@ def agent_setup(dtype=None, **overrides):
     base = {"critic.rbf.counts": COUNTS, "model.memory": 200, "model.neighbours": 10}
     base.update(overrides)
     cfg = config.load("pendulum-vgbp-lstd", base)
-    static = {k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(cfg)}
+    static = config.static_settings(cfg)
     env, _ = envs.make("pendulum")
     agent = agents.make(static, env)
     hp = config.traced_part(cfg, dtype)

@@ -168,21 +168,13 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("runs") / spec.name
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
-    from tqdm import tqdm
 
     bar = None
 
     def plan(total: int) -> None:
         nonlocal bar
         if not args.no_progress and total:
-            bar = tqdm(
-                total=total,
-                unit="trial",
-                desc=spec.name,
-                file=sys.stderr,
-                dynamic_ncols=True,
-                mininterval=0.1 if sys.stderr.isatty() else 5.0,
-            )
+            bar = _progress_bar(total, spec.name)
 
     trials = spec.points[0].cfg["trials"]
     base = 0  # chunk-trials of the chunks finished so far
@@ -235,6 +227,21 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def _progress_bar(total: int, desc: str, delay: float = 0.0):
+    """A tqdm bar on stderr counting trials (rate, time left); a log gets a line every 5 s."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        unit="trial",
+        desc=desc,
+        delay=delay,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        mininterval=0.1 if sys.stderr.isatty() else 5.0,
+    )
+
+
 def _setup_jax(args) -> None:
     """Float64 and the persistent compilation cache, as the flags ask."""
     import jax
@@ -261,13 +268,11 @@ def _run_config(args) -> dict:
 
 
 def _check_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a directory")
-    parent = out
-    while not parent.exists():  # the nearest existing ancestor must be a writable folder
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise UsageError(f"--out {out}: {parent} is not a writable directory")
+    from vgbp_jax import results
+
+    problem = results.out_folder_problem(out)
+    if problem:
+        raise UsageError(problem)
     if out.is_dir() and (out / "summary.json").exists() and not force:
         raise UsageError(f"{out} already holds results; pass --force to overwrite them")
 
@@ -278,7 +283,6 @@ def cmd_run(args) -> int:
     _check_out(out, args.force)
 
     _setup_jax(args)
-    from tqdm import tqdm
 
     from vgbp_jax import experiment, plots, results
 
@@ -290,15 +294,7 @@ def cmd_run(args) -> int:
         # It appears only if the run lasts more than a moment (delay), and is advanced once per
         # trial by a host callback from inside the compiled program.
         nonlocal bar
-        bar = tqdm(
-            total=trials,
-            unit="trial",
-            desc=cfg["experiment"],
-            delay=0.5,
-            file=sys.stderr,
-            dynamic_ncols=True,
-            mininterval=0.1 if sys.stderr.isatty() else 5.0,  # a log gets a line every 5 s
-        )
+        bar = _progress_bar(trials, cfg["experiment"], delay=0.5)
 
     def on_trial(done, total) -> None:
         # max(): with several devices every device reports each trial

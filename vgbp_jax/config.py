@@ -475,6 +475,11 @@ def static_part(cfg: dict[str, Any]) -> tuple:
     )
 
 
+def static_settings(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``static_part`` as the dict ``experiment.build`` takes (lists, not tuples)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in static_part(cfg)}
+
+
 def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
     """The settings that enter the program as arrays, as a nested dict (env.* excluded: see
     ``env_params``). Host (NumPy) arrays: they become device arrays when the program is called,

@@ -311,8 +311,7 @@ def run(
     runs are sharded), ``on_compiled()`` once compilation is done and the run starts.
     ``cfg["devices"]`` devices share the seeds (0: as many as are available and useful).
     """
-    static = dict(config.static_part(cfg))
-    static = {k: list(v) if isinstance(v, tuple) else v for k, v in static.items()}
+    static = config.static_settings(cfg)
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
     prog = build(static, on_trial, resolve_devices(cfg))
     return run_batch(prog, seeds, batch_hp(cfg, len(seeds)), on_compiled)[0]

@@ -213,6 +213,20 @@ def terminal_fraction(terminated: np.ndarray | None) -> float:
     return float(terminated[:, -window:].mean())
 
 
+def out_folder_problem(out: Path) -> str | None:
+    """Why results cannot go into the folder ``out`` (created if missing), or None if they can:
+    ``out`` must be a folder or not exist, and its nearest existing ancestor a writable folder."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out} exists and is not a directory"
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        return f"--out {out}: {parent} is not a writable directory"
+    return None
+
+
 def atomic_write(path: Path, write) -> None:
     """Write through ``write(tmp_path)`` to a temporary file beside ``path``, then rename it into
     place, so an interrupted write never leaves a half-written file under the final name."""

@@ -218,12 +218,10 @@ def run(
     terminated = np.zeros((n_points, n_seeds, trials), bool)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     groups = programs(sweep)
-    layout = []  # (group index, group points, chunk size, chunk starts)
+    layout = []  # (group index, its points, its program, chunk size, chunk starts)
     todo = 0
     for g, pts in enumerate(groups):
-        static = {
-            k: list(v) if isinstance(v, tuple) else v for k, v in config.static_part(pts[0].cfg)
-        }
+        static = config.static_settings(pts[0].cfg)
         devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
         prog = experiment.build(static, on_trial, devices)
         size = min(len(pts) * n_seeds, chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
@@ -237,7 +235,6 @@ def run(
     compiled_programs, compile_s, run_s = 0, 0.0, 0.0
     point_seconds = np.zeros(n_points)
     computed = reused = 0
-    done_points = 0
     for g, pts, prog, size, starts in layout:
         # run r of the group is (point r // n_seeds, seed r % n_seeds)
         point_of = np.repeat(np.arange(len(pts)), n_seeds)
@@ -248,8 +245,8 @@ def run(
         for c, lo in enumerate(starts):
             hi = min(lo + size, len(point_of))
             path = _chunk_path(out, g, c)
-            computed_now = False
-            if path.exists():
+            computed_now = not path.exists()
+            if not computed_now:
                 with np.load(path) as f:
                     r, t = f["returns"], f["terminated"]
                     seconds = float(f["run_seconds"])
@@ -275,14 +272,13 @@ def run(
                     ),
                 )
                 computed += 1
-                computed_now = True
             for j in range(hi - lo):
                 idx = pts[point_of[lo + j]].index
                 returns[idx, (lo + j) % n_seeds] = r[j]
                 terminated[idx, (lo + j) % n_seeds] = t[j]
             done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
             if on_chunk is not None:
-                on_chunk(done_points, n_points, not path.exists() or computed_now)
+                on_chunk(done_points, n_points, computed_now)
         for p in pts:
             point_seconds[p.index] = group_s / len(pts)
     steps = np.array([p.cfg["env.steps"] for p in sweep.points])
@@ -440,8 +436,9 @@ def open_sweep(out: Path) -> xr.Dataset:
 def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     """A folder may be resumed only by the same sweep; finished results need --force."""
     marker = out / "sweep.json"
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} exists and is not a directory")
+    problem = results.out_folder_problem(out)
+    if problem:
+        raise ConfigError(problem)
     if marker.exists():
         previous = json.loads(marker.read_text())
         if previous.get("digest") != sweep.digest() and not force:

@@ -62,3 +62,10 @@ def explore(
     step of a trial (k = 0, every, 2 every, ...) and 0 on the others (Section VI-A.2)."""
     eps = jax.numpy.where(k % every == 0, sigma * z, 0.0)
     return jax.numpy.clip(a + eps, -a_max, a_max)
+
+
+def gaussian_draw(key: jax.Array, n_a: int, dtype) -> dict:
+    """One step's random numbers for the agents with Gaussian exploration (VGBP, MLAC):
+    z ~ N(0, I) for eq. (31), u ~ U[0, 1) for a random memory-replacement rule."""
+    k_z, k_u = jax.random.split(key)
+    return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}

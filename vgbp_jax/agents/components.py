@@ -54,16 +54,18 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
         y = wrap_periodic(tr.s_next - tr.s, state_periodic)
         return llr.insert(mem, x, y, m["scaling"], periodic, rule, u, tr.mask > 0)
 
+    def local_fit(mem, s, a, hp):
+        """Eq. (32) around (s, a): [beta^P_s | beta^P_a | predicted s_{k+1} - s_k]."""
+        m = hp["model"]
+        return llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
+
     def input_jacobian(mem, s, a, hp):
         """beta^P_a = d s_{k+1} / d a (eq. (32)) of the local fit around (s, a), d x n_a."""
-        m = hp["model"]
-        beta = llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
-        return beta[:, d : d + n_a]
+        return local_fit(mem, s, a, hp)[:, d : d + n_a]
 
     def predict(mem, s, a, hp):
         """(s_{k+1} predicted by eq. (32) at (s, a), beta^P_a there)."""
-        m = hp["model"]
-        beta = llr.query(mem, jnp.concatenate([s, a]), m["scaling"], k_nn, m["ridge"], periodic)
+        beta = local_fit(mem, s, a, hp)
         return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d : d + n_a]
 
     return ProcessModel(init, insert, input_jacobian, predict)
@@ -229,8 +231,9 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     def lookup(mem: llr.LLRMemory, s, hp):
         """(V(s), dV/ds, neighbour slots, weights) of the local fit at s."""
         c = hp["critic"]
-        idx, weight = llr.nearest(mem, s, c["scaling"], k_nn, periodic)
-        beta = llr.fit(llr.offsets(mem.x[:, idx], s, periodic), mem.y[:, idx], weight, c["ridge"])
+        beta, idx, weight = llr.query_with_neighbours(
+            mem, s, c["scaling"], k_nn, c["ridge"], periodic
+        )
         return beta[0, d], beta[0, :d], idx, weight
 
     def init(hp):

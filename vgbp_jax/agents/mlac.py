@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from vgbp_jax.agents import rates
-from vgbp_jax.agents.base import Agent, Transition, explore
+from vgbp_jax.agents.base import Agent, Transition, explore, gaussian_draw
 from vgbp_jax.agents.components import make_critic, process_model
 from vgbp_jax.approx import llr
 
@@ -60,8 +60,9 @@ def make(static: dict[str, Any], env) -> Agent:
     def policy(mem: llr.LLRMemory, s, hp):
         """pi(s): the actor's local affine fit at s (eq. (22)), saturated; and its neighbours."""
         x = hp["actor"]
-        idx, weight = llr.nearest(mem, s, x["scaling"], k_nn, periodic)
-        beta = llr.fit(llr.offsets(mem.x[:, idx], s, periodic), mem.y[:, idx], weight, x["ridge"])
+        beta, idx, weight = llr.query_with_neighbours(
+            mem, s, x["scaling"], k_nn, x["ridge"], periodic
+        )
         a_max = hp["env"].a_max
         return jnp.clip(beta[:, d], -a_max, a_max), idx, weight
 
@@ -83,9 +84,7 @@ def make(static: dict[str, Any], env) -> Agent:
         return policy(state.actor.memory, s, hp)[0]
 
     def draw(key, hp):
-        k_z, k_u = jax.random.split(key)
-        dtype = hp["gamma"].dtype
-        return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}
+        return gaussian_draw(key, n_a, hp["gamma"].dtype)
 
     def act(state: MLACState, s, noise, k, hp):
         _, critic_state = critic.at(state.critic, s, hp)  # remembers V(s) for the TD error

@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from vgbp_jax.agents.base import Agent, Transition, explore
+from vgbp_jax.agents.base import Agent, Transition, explore, gaussian_draw
 from vgbp_jax.agents.components import make_critic, process_model
 from vgbp_jax.approx import llr
 from vgbp_jax.envs.base import wrap_periodic
@@ -111,10 +111,7 @@ def make(static: dict[str, Any], env) -> Agent:
         return action(state, s, critic.gradient(state.critic, s, hp), hp)
 
     def draw(key, hp):
-        """One step's random numbers: z ~ N(0, I) for exploration, u ~ U[0, 1) for the memory."""
-        k_z, k_u = jax.random.split(key)
-        dtype = hp["gamma"].dtype
-        return {"z": jax.random.normal(k_z, (n_a,), dtype), "u": jax.random.uniform(k_u, (), dtype)}
+        return gaussian_draw(key, n_a, hp["gamma"].dtype)
 
     def act(state: VGBPState, s, noise, k, hp):
         dv_ds, critic_state = critic.at(state.critic, s, hp)

@@ -162,8 +162,21 @@ def query(
     periodic: Sequence[bool],
 ) -> Float[Array, "m n1"]:
     """Local affine model around q: columns 0..n-1 are dy/dx, the last is the prediction at q."""
+    return query_with_neighbours(mem, q, w, k, ridge, periodic)[0]
+
+
+def query_with_neighbours(
+    mem: LLRMemory,
+    q: Float[Array, " n"],
+    w: Float[Array, " n"],
+    k: int,
+    ridge: Float[Array, ""],
+    periodic: Sequence[bool],
+):
+    """``query``, and the neighbours it fitted: (beta, slot indices, 0/1 weights). A learner that
+    updates the samples near q (the LLR critic's traces, the MLAC actor) needs them."""
     idx, weight = nearest(mem, q, w, k, periodic)
-    return fit(offsets(mem.x[:, idx], q, periodic), mem.y[:, idx], weight, ridge)
+    return fit(offsets(mem.x[:, idx], q, periodic), mem.y[:, idx], weight, ridge), idx, weight
 
 
 def predict(beta: Float[Array, "m n1"], dx: Float[Array, " n"]) -> Float[Array, " m"]:
