@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -156,3 +157,23 @@ def test_quick_plan_is_smaller_than_the_full_one():
     assert bench.FULL.scaling_runs == (1, 2, 5, 20, 100, 500)
     assert bench.QUICK.trials is not None and bench.FULL.trials is None
     assert bench.QUICK.seeds == bench.FULL.seeds == 20
+
+
+def test_quick_takes_the_tables_run_as_the_first_invocation(tmp_path, monkeypatch):
+    """``--quick`` with the cache on: the experiment table's VGBP-LSTD run compiled into the
+    cache, so one fresh process of its shape is the warm second invocation (it loads the stored
+    run program); the scaling runs on the table's devices and reuses its run."""
+    monkeypatch.setenv("VGBP_CACHE_DIR", str(tmp_path / "cache"))  # cold: a cache of its own
+    plan = dataclasses.replace(TINY_PLAN, scaling_devices=None)
+    argv = ["--quick", "--experiments", NAME, "--devices", "1", "--json", str(tmp_path / "b.json")]
+    rc, stdout, stderr = run_bench(argv, plan)
+    assert rc == 0, stderr
+    report = json.loads((tmp_path / "b.json").read_text())
+    [e] = report["experiments"]
+    c = report["cache"]
+    assert (c["seeds"], c["trials"]) == (e["seeds"], e["trials"])
+    assert c["cold_compile_seconds"] == e["compile_seconds"] and not c["cold_compile_cache_hit"]
+    assert c["cold_process_seconds"] is None and _positive(c["warm_process_seconds"])
+    assert c["warm_compile_seconds"] < 0.5 * c["cold_compile_seconds"]
+    assert report["scaling"][1]["compile_seconds"] == e["compile_seconds"]
+    assert "1 fresh process" in stderr and "then a fresh process" in stdout

@@ -12,6 +12,7 @@ import subprocess
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
@@ -65,7 +66,7 @@ def test_a_stored_program_loads_without_tracing_and_computes_the_same(store, mon
     cfg = config.load(NAME, {**TINY, "devices": devices})
     first, counts = counted_run(monkeypatch, cfg)
     assert counts == {"traces": 1}
-    assert len(entries(store)) == devices  # one executable per device
+    assert len(entries(store)) == 1  # one entry, loaded onto each device
     second, counts = counted_run(monkeypatch, cfg)
     assert counts == {"hits": devices}  # loaded, not traced
     assert same_results(first, second)
@@ -199,6 +200,32 @@ def test_a_new_process_loads_the_stored_program(tmp_path):
         with xr.open_dataset(out / "results.nc") as ds:
             outs.append(ds.load())
         stamps.append({p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.pkl")})
-    assert len(stamps[0]) == 4  # the run and the evaluation program, on each of 2 devices
+    assert len(stamps[0]) == 2  # the run and the evaluation program, each for both devices
     assert stamps[1] == stamps[0]
     xr.testing.assert_identical(outs[1], outs[0])  # returns, policy maps, greedy trials
+
+
+def test_a_replicated_program_runs_on_its_device_and_computes_what_its_own_compilation_does():
+    """``replicate`` copies the executable compiled for one device onto another without
+    compiling: the copy runs there (XLA's device assignment moved too) and its results are
+    bitwise those of a compilation for that device."""
+    if len(jax.devices()) < 2:
+        pytest.skip("needs two devices")
+    d0, d1 = jax.devices()[:2]
+
+    def step(c, _):
+        return jnp.tanh(c @ c.T) + jnp.linalg.inv(c + 3.0), None  # a LAPACK call inside
+
+    def f(x):
+        return jax.lax.scan(step, x, None, 5)[0]
+
+    x = np.random.default_rng(0).random((16, 16), np.float32)
+    x0, x1 = jax.device_put(x, d0), jax.device_put(x, d1)
+    compiled0 = jax.jit(f).lower(x0).compile()
+    (copy,) = executables.replicate(compiled0, [d1])
+    out = copy(x1)
+    assert out.devices() == {d1}
+    np.testing.assert_array_equal(out, jax.jit(f).lower(x1).compile()(x1))
+    np.testing.assert_array_equal(out, compiled0(x0))
+    with pytest.raises(Exception, match="device"):
+        copy(x0)  # the copy belongs to its device only

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 import pytest
 
-from vgbp_jax import config, experiment
+from vgbp_jax import config, executables, experiment
 
 NAME = "pendulum-vgbp-lstd"
 TINY = {"seeds": 2, "trials": 2, "model.memory": 200, "model.neighbours": 10}
@@ -101,20 +101,53 @@ def _leaf_names(tree) -> list[str]:
 
 @pytest.mark.parametrize("devices", [1, 2])
 def test_one_run_traces_and_compiles_the_program_once(monkeypatch, devices):
-    """One trace of the program; one XLA compile per device (each device runs its own copy of the
-    single-device program, compiled concurrently: see experiment.build). The devices' copies are
-    lowered one after another, so the second reuses the first's trace (lowered at once, in two
-    threads, both traced)."""
+    """One trace of the program and one XLA compile, for any number of devices: each device runs
+    its own copy of the single-device program, compiled for the first and copied onto the others
+    (``executables.replicate``). With JAX's persistent cache off, as inside the store (an earlier
+    in-process ``vgbp run`` of the session may have switched that cache on)."""
     cfg = config.load(NAME, {**TINY, "devices": devices})
-    with counting(monkeypatch) as counts:
+    with executables._without_jax_cache(), counting(monkeypatch) as counts:
         res = experiment.run(cfg)
     assert np.all(np.isfinite(res.returns))
     assert dict(counts) == {
         "program traces": 1,
         "trial traces": 1,
         "jit traces": 1,
-        "xla compiles": devices,
+        "xla compiles": 1,
     }
+
+
+def test_with_jax_cache_each_device_compiles_but_the_trace_is_shared(monkeypatch, tmp_path):
+    """Where JAX's own cache may supply an executable (which cannot be copied), each device's
+    copy is compiled; the copies are lowered one after another, so the second reuses the first's
+    trace (lowered at once, in two threads, both traced)."""
+    cfg = config.load(NAME, {**TINY, "devices": 2})
+    with jax_cache(tmp_path), counting(monkeypatch) as counts:  # an empty cache: compiled
+        assert executables.jax_cache_in_use()
+        experiment.run(cfg)
+    assert dict(counts) == {
+        "program traces": 1,
+        "trial traces": 1,
+        "jit traces": 1,
+        "xla compiles": 2,
+    }
+
+
+@contextlib.contextmanager
+def jax_cache(path):
+    """JAX's persistent cache on, in ``path``, inside; the settings restored afterwards."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    was = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_enable_compilation_cache", True)
+    compilation_cache.reset_cache()
+    try:
+        yield
+    finally:
+        jax.config.update("jax_compilation_cache_dir", was[0])
+        jax.config.update("jax_enable_compilation_cache", was[1])
+        compilation_cache.reset_cache()
 
 
 def _tiny() -> tuple[dict, dict]:

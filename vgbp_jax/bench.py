@@ -16,11 +16,16 @@ What is measured, and why:
   seed-steps/s over the reference's.
 * **Scaling**: VGBP-LSTD seed-steps/s against the batch size (number of runs in one program), to
   show where batching stops paying; written as a log-log plot too. On one device, so that the curve
-  is about batching alone.
+  is about batching alone; ``--quick`` on the devices ``vgbp run`` would use (its ``dev`` column),
+  so that its 20-run point is the experiment table's run and not another compilation.
 * **Warm cache**: the compile time a second ``vgbp run`` gets from the persistent cache. Measured
   honestly, in two fresh Python processes (``python -m vgbp_jax.cli run ...``) sharing an empty
   temporary ``VGBP_CACHE_DIR``: the first compiles cold, the second reads the cache. Both compile
-  times come from the ``compile_seconds`` of the ``summary.json`` each writes.
+  times come from the ``compile_seconds`` of the ``summary.json`` each writes. ``--quick`` saves
+  the first process (10 s of its minute): the experiment table's VGBP-LSTD run, which compiled
+  into the user's cache (its ``cached`` column says whether that was cold), is the first
+  invocation, and one fresh process of the same shape is the second (without the cache, the two
+  processes as above).
 
 ``--quick`` runs fewer trials and batch sizes (under a minute on a 2-core laptop); the full bench
 takes a few minutes. Bad input (an output path in a missing directory, an unknown experiment) exits
@@ -66,12 +71,14 @@ class Plan:
     cache_seeds: int = 20
     cache_trials: int = 2
     devices: int = 0  # as ``vgbp run --devices``: 0 = every (host) device
-    scaling_devices: int = 1
+    scaling_devices: int | None = 1  # None: as ``devices``, so the experiment table's run is reused
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # --set for every run
 
 
 FULL = Plan()
-QUICK = Plan(trials=5, scaling_runs=(1, 20, 100), scaling_trials=5, reference_trials=3)
+QUICK = Plan(
+    trials=5, scaling_runs=(1, 20, 100), scaling_trials=5, reference_trials=3, scaling_devices=None
+)
 
 
 # --- command line -------------------------------------------------------------------------------
@@ -152,13 +159,22 @@ def _bench(args: argparse.Namespace, plan: Plan | None) -> int:
     load_start = _load_average()
     say(f"NumPy reference, 1 seed x {plan.reference_trials} trials")
     reference = measure_reference(plan.reference_trials)
-    experiments = [measure_experiment(name, plan, say) for name in names]
+    quick_cache = bool(args.quick and cache)  # see measure_cache
+    experiments = [
+        measure_experiment(name, plan, say, evaluate=quick_cache and name == SCALED)
+        for name in names
+    ]
     scaling = measure_scaling(plan, experiments, say)
     ref_speed = reference["seed_steps_per_second"]
     for row in scaling:
         row["speedup_vs_reference"] = row["seed_steps_per_second"] / ref_speed
-    say(f"warm-cache check: 2 fresh processes, {plan.cache_seeds} seeds x {plan.cache_trials}")
-    cache_check = measure_cache(plan)
+    first = next((e for e in experiments if e["name"] == SCALED), None) if quick_cache else None
+    processes = "1 fresh process" if first else "2 fresh processes"
+    seeds, trials = (
+        (first["seeds"], first["trials"]) if first else (plan.cache_seeds, plan.cache_trials)
+    )
+    say(f"warm-cache check: {processes}, {seeds} seeds x {trials}")
+    cache_check = measure_cache(plan, first)
 
     report = {
         "quick": bool(args.quick),
@@ -292,14 +308,23 @@ def _cache_hits() -> Iterator[list[int]]:
 
 
 def time_run(
-    name: str, plan: Plan, seeds: int, trials: int | None, devices: int | None = None
+    name: str,
+    plan: Plan,
+    seeds: int,
+    trials: int | None,
+    devices: int | None = None,
+    evaluate: bool = False,
 ) -> dict[str, Any]:
-    """One ``experiment.run`` of ``name``: its timings as a JSON-ready dict."""
+    """One ``experiment.run`` of ``name``: its timings as a JSON-ready dict. ``evaluate``: then
+    evaluate the final policies, untimed, as ``vgbp run`` does (so that the store holds that
+    program too)."""
     from vgbp_jax import config, experiment
 
     cfg = config.load(name, _overrides(plan, seeds, trials, devices))
     with _cache_hits() as hits:
         res = experiment.run(cfg)
+    if evaluate:
+        experiment.evaluate(res.program, res.final_state, res.hp)
     return {
         "name": name,
         "seeds": cfg["seeds"],
@@ -312,10 +337,12 @@ def time_run(
     }
 
 
-def measure_experiment(name: str, plan: Plan, say: Callable[[str], None]) -> dict[str, Any]:
+def measure_experiment(
+    name: str, plan: Plan, say: Callable[[str], None], evaluate: bool = False
+) -> dict[str, Any]:
     trials = "TOML" if plan.trials is None else plan.trials
     say(f"{name}, {plan.seeds} seeds x {trials} trials")
-    return time_run(name, plan, plan.seeds, plan.trials)
+    return time_run(name, plan, plan.seeds, plan.trials, evaluate=evaluate)
 
 
 def measure_scaling(
@@ -325,13 +352,14 @@ def measure_scaling(
     from vgbp_jax import config, experiment
 
     done = {(e["seeds"], e["trials"], e["devices"]): e for e in experiments if e["name"] == SCALED}
+    devices = plan.scaling_devices  # None: plan.devices (see _overrides)
     rows = []
     for runs in plan.scaling_runs:
-        cfg = config.load(SCALED, _overrides(plan, runs, plan.scaling_trials, plan.scaling_devices))
+        cfg = config.load(SCALED, _overrides(plan, runs, plan.scaling_trials, devices))
         row = done.get((runs, plan.scaling_trials, experiment.resolve_devices(cfg)))
         if row is None:
             say(f"scaling: {runs} runs x {plan.scaling_trials} trials")
-            row = time_run(SCALED, plan, runs, plan.scaling_trials, plan.scaling_devices)
+            row = time_run(SCALED, plan, runs, plan.scaling_trials, devices)
         row = dict(row)
         rows.append({"runs": row.pop("seeds"), **{k: v for k, v in row.items() if k != "name"}})
     return rows
@@ -352,8 +380,25 @@ def measure_reference(trials: int) -> dict[str, Any]:
     }
 
 
-def measure_cache(plan: Plan) -> dict[str, Any]:
-    """Cold and warm compile seconds of two fresh ``vgbp run`` processes sharing a new cache."""
+def measure_cache(plan: Plan, first: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Cold and warm compile seconds of two fresh ``vgbp run`` processes sharing a new cache; or,
+    given ``first`` (the experiment table's run of the same experiment, which compiled into the
+    user's cache), of that run and one fresh process of its shape using that cache."""
+    if first is not None:
+        with tempfile.TemporaryDirectory(prefix="vgbp-bench-") as tmp:
+            warm = _cli_run(plan, Path(tmp) / "warm", dict(os.environ), first)
+        return {
+            "experiment": SCALED,
+            "seeds": first["seeds"],
+            "trials": first["trials"],
+            "cold_compile_seconds": first["compile_seconds"],
+            "cold_compile_cache_hit": first["compile_cache_hit"],
+            "warm_compile_seconds": warm["compile_seconds"],
+            "cold_process_seconds": None,
+            "warm_process_seconds": warm["process_seconds"],
+            "cache_files": None,
+            "first_invocation": "the experiment table's run, in this process",
+        }
     with tempfile.TemporaryDirectory(prefix="vgbp-bench-") as tmp:
         env = {k: v for k, v in os.environ.items() if k != "VGBP_NO_CACHE"}
         env["VGBP_CACHE_DIR"] = str(Path(tmp) / "cache")
@@ -365,17 +410,26 @@ def measure_cache(plan: Plan) -> dict[str, Any]:
         "seeds": plan.cache_seeds,
         "trials": plan.cache_trials,
         "cold_compile_seconds": cold["compile_seconds"],
+        "cold_compile_cache_hit": False,
         "warm_compile_seconds": warm["compile_seconds"],
         "cold_process_seconds": cold["process_seconds"],
         "warm_process_seconds": warm["process_seconds"],
         "cache_files": entries,
+        "first_invocation": "a fresh process with an empty cache",
     }
 
 
-def _cli_run(plan: Plan, out: Path, env: dict[str, str]) -> dict[str, float]:
+def _cli_run(
+    plan: Plan, out: Path, env: dict[str, str], shape: dict[str, Any] | None = None
+) -> dict[str, float]:
+    """A fresh ``vgbp run`` process of ``plan``'s cache check (or of ``shape``'s seeds, trials
+    and devices, an experiment-table row)."""
+    seeds, trials = (
+        (shape["seeds"], shape["trials"]) if shape else (plan.cache_seeds, plan.cache_trials)
+    )
     argv = [sys.executable, "-m", "vgbp_jax.cli", "run", SCALED, "--no-progress", "--out", str(out)]
-    argv += ["--seeds", str(plan.cache_seeds), "--trials", str(plan.cache_trials)]
-    argv += ["--devices", str(plan.devices)]
+    argv += ["--seeds", str(seeds), "--trials", str(trials)]
+    argv += ["--devices", str(shape["devices"] if shape else plan.devices)]
     for key, value in plan.overrides.items():
         argv += ["--set", f"{key}={json.dumps(value)}"]
     t0 = time.perf_counter()
@@ -469,13 +523,21 @@ def format_report(report: dict[str, Any]) -> str:
             f"{r['speedup_vs_reference']:>7,.1f}x"
         )
     c = report["cache"]
-    lines += [
-        "",
-        f"persistent cache ({c['experiment']}, {c['seeds']} seeds x {c['trials']} trials, fresh "
-        f"processes): compile {c['cold_compile_seconds']:.2f} s cold, "
-        f"{c['warm_compile_seconds']:.2f} s warm; process {c['cold_process_seconds']:.1f} s cold, "
-        f"{c['warm_process_seconds']:.1f} s warm",
-    ]
+    head = f"persistent cache ({c['experiment']}, {c['seeds']} seeds x {c['trials']} trials"
+    if c["cold_process_seconds"] is None:  # --quick: the experiment table's run came first
+        cold = "cached already" if c["cold_compile_cache_hit"] else "cold"
+        line = (
+            f"{head}; first this process's run, then a fresh process): compile "
+            f"{c['cold_compile_seconds']:.2f} s {cold}, {c['warm_compile_seconds']:.2f} s warm; "
+            f"warm process {c['warm_process_seconds']:.1f} s"
+        )
+    else:
+        line = (
+            f"{head}, fresh processes): compile {c['cold_compile_seconds']:.2f} s cold, "
+            f"{c['warm_compile_seconds']:.2f} s warm; process {c['cold_process_seconds']:.1f} s "
+            f"cold, {c['warm_process_seconds']:.1f} s warm"
+        )
+    lines += ["", line]
     return "\n".join(lines)
 
 

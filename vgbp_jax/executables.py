@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -43,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 import numpy as np
+from jax._src.lib import xla_client
 from jax.experimental import serialize_executable
 from jax.experimental.compilation_cache import compilation_cache
 
@@ -154,13 +156,62 @@ def _prepare_kernels() -> None:
     jax.jit(jnp.linalg.solve).lower(one, one)
 
 
-def _load(path: Path, device) -> jax.stages.Compiled:
+class _OntoDevice(serialize_executable._JaxPjrtUnpickler):
+    """Unpickles a serialised single-device executable onto ``device``, whichever device it was
+    compiled for: its shardings name ``device``, and XLA's device assignment is replaced too (a
+    copy with the compiled one was refused at launch: "replica is assigned to device cpu:0")."""
+
+    def __init__(self, file, device):
+        super().__init__(file, device.client, [device])
+        self.device = device
+
+    def persistent_load(self, pid):
+        if pid[0] == "device":
+            return self.device
+        if pid[0] == "exec":
+            options = xla_client.CompileOptions()
+            options.device_assignment = xla_client.DeviceAssignment.create(
+                np.array([[self.device.id]])
+            )
+            return self.backend.deserialize_executable(
+                pid[1], executable_devices=self.execution_devices, compile_options=options
+            )
+        return super().persistent_load(pid)
+
+
+def _onto(serialised: tuple, device) -> jax.stages.Compiled:
+    """A serialised executable (the triple ``serialize_executable.serialize`` gives), loaded on
+    ``device``."""
     _prepare_kernels()
-    with path.open("rb") as f:
-        blob, in_tree, out_tree = pickle.load(f)
-    return serialize_executable.deserialize_and_load(
-        blob, in_tree, out_tree, execution_devices=[device]
+    blob, in_tree, out_tree = serialised
+    unloaded, args_info, no_kwargs = _OntoDevice(io.BytesIO(blob), device).load()
+    compiled = jax.stages.Compiled(
+        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
     )
+    if compiled._executable.xla_executable.local_devices() != [device]:
+        raise RuntimeError(f"executable not moved to {device}")
+    return compiled
+
+
+def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
+    """Copies of a freshly compiled single-device executable for other ``devices``, without
+    compiling again: the machine code is the same for every host device, so a copy computes
+    bitwise what a compilation for its device does (tested), and a two-device run compiles
+    once instead of twice. Not for an executable loaded from JAX's persistent cache (see the
+    module docstring: its copies lack their kernels)."""
+    serialised = serialize_executable.serialize(compiled)
+    return [_onto(serialised, d) for d in devices]
+
+
+def jax_cache_in_use() -> bool:
+    """Whether JAX's persistent cache may have supplied a compilation."""
+    cfg = jax.config
+    return bool(cfg.jax_enable_compilation_cache and cfg.jax_compilation_cache_dir)
+
+
+def _load(path: Path, device) -> jax.stages.Compiled:
+    with path.open("rb") as f:
+        return _onto(pickle.load(f), device)
 
 
 STALE_DAYS = 7  # a folder of another source version unused this long is removed
@@ -212,16 +263,16 @@ def compile_all(
     recipe: str | None,
 ) -> list[jax.stages.Compiled]:
     """One executable per device share ``parts`` (each on one device): from the store if it has
-    them, else ``compile_fresh()``, kept in the store. ``recipe`` describes the program to the
-    store (``None``: it cannot be kept, compile as usual)."""
+    it, else ``compile_fresh()``, kept in the store. ``recipe`` describes the program to the
+    store (``None``: it cannot be kept, compile as usual). One entry serves every device: it is
+    loaded onto each share's device."""
     if _root is None or recipe is None:
         return compile_fresh()
-    paths: list[Path] = []
+    path = None
     try:
-        key = _key(recipe, parts)
-        paths = [_root / source_hash() / f"{key}-{i}.pkl" for i in range(len(parts))]
-        if all(p.is_file() for p in paths):
-            loaded = [_load(p, device_of(part)) for p, part in zip(paths, parts, strict=True)]
+        path = _root / source_hash() / f"{_key(recipe, parts)}.pkl"
+        if path.is_file():
+            loaded = [_load(path, device_of(part)) for part in parts]
             for _ in loaded:
                 jax.monitoring.record_event(HIT_EVENT)
             return loaded
@@ -230,8 +281,8 @@ def compile_all(
     with _without_jax_cache():
         compiled = compile_fresh()
     try:
-        for path, exe in zip(paths, compiled, strict=True):
-            _save(path, exe)
+        if path is not None:
+            _save(path, compiled[0])
     except Exception:  # not serialisable (a debug callback), disk full, no access: not kept
         pass
     return compiled

@@ -15,6 +15,7 @@ so its numbers are bitwise the same alone, in a batch, in a sweep or on several 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import json
 import time
@@ -362,18 +363,25 @@ def program_recipe(kind: str, static: dict[str, Any]) -> str:
 
 
 def _compile_each(fn: Callable, parts: list, recipe: str | None = None) -> list:
-    """One executable of the jitted ``fn`` per device share, compiled concurrently (XLA compiles
-    outside the GIL), so several devices cost about the compile time of one; from the store of
-    compiled programs when it has them (``recipe``: see ``executables.compile_all``)."""
+    """One executable of the jitted ``fn`` per device share, from the store of compiled programs
+    when it has it (``recipe``: see ``executables.compile_all``). A fresh program is compiled
+    once, for the first share's device, and copied to the others (``executables.replicate``):
+    compiling a copy per device, even concurrently, took 8.1 s against 5 s for one (measured,
+    VGBP-LSTD on two devices, cold). Where JAX's cache may have supplied the compilation, which
+    cannot be copied, each device's copy is compiled, concurrently (outside the GIL)."""
 
     def compile_fresh() -> list:
-        # Lowered one after another: the first traces the program, the others reuse that trace
-        # (two threads tracing at once would both trace, under the GIL).
-        lowered = [fn.lower(*part) for part in parts]
+        first = fn.lower(*parts[0]).compile()
         if len(parts) == 1:
-            return [lowered[0].compile()]
-        with concurrent.futures.ThreadPoolExecutor(len(parts)) as pool:
-            return list(pool.map(lambda low: low.compile(), lowered))
+            return [first]
+        if not executables.jax_cache_in_use():
+            with contextlib.suppress(Exception):  # a JAX without these internals: compile each
+                return [first, *executables.replicate(first, map(executables.device_of, parts[1:]))]
+        # Lowered one after another: the first reuses the trace above (two threads tracing at
+        # once would both trace, under the GIL).
+        lowered = [fn.lower(*part) for part in parts[1:]]
+        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+            return [first, *pool.map(lambda low: low.compile(), lowered)]
 
     return executables.compile_all(compile_fresh, parts, recipe)
 
