@@ -12,7 +12,7 @@ import pytest
 from scipy import optimize
 
 from vgbp_jax import agents, config, envs
-from vgbp_jax.agents import vgbp
+from vgbp_jax.agents import components, vgbp
 from vgbp_jax.agents.base import Transition, explore
 from vgbp_jax.approx import llr
 
@@ -348,3 +348,43 @@ def test_agent_queries_the_model_at_the_configured_action(query_action, x64):
     got = float(agent.greedy(state, jnp.asarray(s), hp)[0])
     want = 0.0 if query_action == "zero" else 1.5
     assert got == pytest.approx(want, abs=1e-6)
+
+
+def test_exact_model_is_the_simulators_jacobian_by_finite_differences(x64):
+    """``model.kind = "exact"``: beta^P_a (and the greedy action from it) is the finite-difference
+    slope of the simulator's next state in the action, and the prediction its next state; the
+    memory stays empty. Across the wrap at +-pi the state difference is the small one."""
+    _, agent, hp = agent_setup(jnp.float64, **{"model.kind": "exact"})
+    state = agent.init(jax.random.PRNGKey(0), hp)
+    env, _ = envs.make("pendulum")
+    rng = np.random.default_rng(3)
+    theta = rng.normal(size=36) * 100
+    state = state._replace(critic=state.critic._replace(theta=jnp.asarray(theta)))
+    model = components.exact_model(env)
+    for s in ([0.3, 1.0], [PI - 0.001, 8.0], [-2.0, -12.0]):
+        s = np.asarray(s)
+        eps = 1e-6
+        step = [
+            np.asarray(env.dynamics(jnp.asarray(s), jnp.asarray([e]), hp["env"]))
+            for e in (-eps, eps)
+        ]
+        diff = step[1] - step[0]
+        diff[0] = wrap_np(diff[0])
+        slope = diff / (2 * eps)
+        beta_a = np.asarray(model.input_jacobian(state.model, jnp.asarray(s), jnp.zeros(1), hp))
+        np.testing.assert_allclose(beta_a[:, 0], slope, rtol=1e-5)
+        s_q, _ = model.predict(state.model, jnp.asarray(s), jnp.zeros(1), hp)
+        want_next = np.asarray(env.dynamics(jnp.asarray(s), jnp.zeros(1), hp["env"]))
+        np.testing.assert_allclose(s_q, want_next, atol=1e-9)
+        want = np.clip(0.5 * 0.97 * (value_gradient_np(theta, s) @ slope), -3.0, 3.0)
+        assert float(agent.greedy(state, jnp.asarray(s), hp)[0]) == pytest.approx(want, rel=1e-5)
+    tr = Transition(
+        s=jnp.asarray([0.1, 0.0]),
+        a=jnp.asarray([1.0]),
+        r=jnp.float64(-1.0),
+        s_next=jnp.asarray([0.1, 0.5]),
+        terminal=jnp.float64(0.0),
+        mask=jnp.float64(1.0),
+    )
+    after = agent.observe(state, tr, agent.draw(jax.random.PRNGKey(1), hp), hp)
+    assert int(after.model.count) == 0

@@ -181,6 +181,11 @@ def _model_settings() -> dict[str, Setting]:
     """The LLR process model of VGBP and MLAC, eq. (32); Table II."""
     s = _llr_settings("model", 2500, 30, [1.0, 0.1, 1.0])
     s["model.query_action"] = Setting("str", "zero", static=True, choices=("zero", "previous"))
+    # Not in the paper: "exact" replaces the learned model by the simulator's own Jacobian, to
+    # separate what model learning costs from what critic learning costs (agents/components.py)
+    s["model.kind"] = Setting(
+        "str", "llr", static=True, choices=("llr", "exact"), doc="learned (LLR) or exact model"
+    )
     return s
 
 

@@ -38,6 +38,13 @@ class ProcessModel(NamedTuple):
 
 
 def process_model(static: dict[str, Any], env) -> ProcessModel:
+    """The LLR process model of Table II; or, with ``model.kind = "exact"`` (not in the paper, a
+    diagnostic), the simulator's own one-step map: its local fit is the exact Jacobian of
+    s_{k+1} - s_k (wrapped) at the query point, and nothing is stored. With it, VGBP-LSTD's
+    20-seed pendulum run learned no faster (README): what limits its learning speed is the
+    critic, not the model."""
+    if static.get("model.kind", "llr") == "exact":
+        return exact_model(env)
     d, n_a = env.state_dim, env.action_dim
     n_mem, k_nn, rule = static["model.memory"], static["model.neighbours"], static["model.replace"]
     metric = static.get("model.metric", "euclidean")
@@ -84,6 +91,36 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
         """(s_{k+1} predicted by eq. (32) at (s, a), beta^P_a there)."""
         beta = local_fit(mem, s, a, hp)
         return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d : d + n_a]
+
+    return ProcessModel(init, insert, input_jacobian, predict)
+
+
+def exact_model(env) -> ProcessModel:
+    """The process model as the simulator knows it: [beta^P_s | beta^P_a | s_{k+1} - s_k] at the
+    query point, by forward-mode differentiation of ``env.dynamics``, in the layout of the LLR
+    model's local fit (eq. (32), the state difference wrapped), so the agents use it unchanged."""
+    d = env.state_dim
+    state_periodic = jnp.asarray(env.periodic())
+
+    def local_fit(s, a, hp):
+        def difference(x):
+            return wrap_periodic(env.dynamics(x[:d], x[d:], hp["env"]) - x[:d], state_periodic)
+
+        x = jnp.concatenate([s, a])
+        return jnp.concatenate([jax.jacfwd(difference)(x), difference(x)[:, None]], axis=1)
+
+    def init(hp):  # an empty one-slot memory: the agents' state keeps its structure
+        return llr.init(1, d + env.action_dim, d, hp["gamma"].dtype, False)
+
+    def insert(mem, tr, u, hp):
+        return mem
+
+    def input_jacobian(mem, s, a, hp):
+        return local_fit(s, a, hp)[:, d:-1]
+
+    def predict(mem, s, a, hp):
+        beta = local_fit(s, a, hp)
+        return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d:-1]
 
     return ProcessModel(init, insert, input_jacobian, predict)
 
