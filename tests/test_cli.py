@@ -307,3 +307,28 @@ def test_a_signal_prints_one_line_and_writes_nothing(tmp_path, name, status, mes
     assert err.strip() == f"vgbp: {message}; no results written"
     assert not out.exists() or not any(out.iterdir())
     assert time.perf_counter() - t0 < 20  # leaves without finishing the run
+
+
+def test_greedy_test_is_saved_summarised_and_drawn(tmp_path):
+    """``--set greedy_test=true``: results.nc holds ``greedy_test_returns`` (seed, trial),
+    summary.json its mean and failure fraction per trial (of the same values), and the learning
+    curve draws the mean (an extra line); without it none of these."""
+    plain = tmp_path / "plain"
+    rc, _, stderr = run_main([*RUN_ARGS, "--out", str(plain)])
+    assert rc == 0, stderr
+    out = tmp_path / "greedy"
+    rc, _, stderr = run_main([*RUN_ARGS, "--set", "greedy_test=true", "--out", str(out)])
+    assert rc == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    with xr.open_dataset(out / "results.nc") as ds:
+        g = ds["greedy_test_returns"]
+        assert g.dims == ("seed", "trial") and g.shape == (2, 3)
+        g = g.values
+    with xr.open_dataset(plain / "results.nc") as ds:
+        assert "greedy_test_returns" not in ds
+    assert "greedy_test_mean" not in json.loads((plain / "summary.json").read_text())
+    np.testing.assert_allclose(summary["greedy_test_mean"], g.mean(axis=0), rtol=1e-9)
+    np.testing.assert_allclose(summary["greedy_test_fail_fraction"], (g < -1600).mean(axis=0))
+    assert (out / "learning_curve.png").stat().st_size != (
+        plain / "learning_curve.png"
+    ).stat().st_size

@@ -216,3 +216,39 @@ def test_the_device_shares_are_dispatched_at_once():
     np.testing.assert_array_equal(outs[1], [0.0, 0.0])
     (_, first_end), (second_start, _) = sorted(spans)
     assert second_start < first_end  # the second began before the first ended
+
+
+GREEDY_CASES = [
+    ("pendulum-vgbp-lstd", {**TINY, "trials": 4}),
+    ("manipulator-vgbp-lstd", {"seeds": 2, "trials": 3, "env.steps": 20, "model.memory": 300}),
+    ("pendulum-sarsa", {"seeds": 2, "trials": 4}),
+]
+
+
+@pytest.mark.parametrize(("name", "overrides"), GREEDY_CASES, ids=[c[0] for c in GREEDY_CASES])
+def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
+    name, overrides, monkeypatch
+):
+    """``greedy_test``: the learning is bitwise that of the run without it; after the last trial
+    the greedy trial's return is the evaluation's from that trial's start state (the
+    manipulator starts each trial in another corner); the chunked run with progress reports
+    gives the same greedy returns; without the setting there are none."""
+    cfg = config.load(name, {**overrides, "greedy_test": True})
+    plain = experiment.run(config.load(name, overrides))
+    tested = experiment.run(cfg)
+    assert plain.greedy_returns is None
+    np.testing.assert_array_equal(plain.returns, tested.returns)
+    for a, b in zip(
+        jax.tree.leaves(plain.final_state), jax.tree.leaves(tested.final_state), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    trials = cfg["trials"]
+    assert tested.greedy_returns.shape == (cfg["seeds"], trials)
+    ev = experiment.evaluate(tested.program, tested.final_state, tested.hp)
+    last_start = (trials - 1) % ev.rewards.shape[1]
+    np.testing.assert_allclose(
+        tested.greedy_returns[:, -1], ev.rewards[:, last_start].sum(-1), rtol=1e-5
+    )
+    monkeypatch.setattr(experiment, "PROGRESS_REPORTS", 2)  # chunks of about half the trials
+    chunked = experiment.run(cfg, on_trial=lambda done, total: None)
+    np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)

@@ -106,6 +106,7 @@ def test_one_run_traces_and_compiles_the_program_once(monkeypatch, devices):
     (``executables.replicate``). With JAX's persistent cache off, as inside the store (an earlier
     in-process ``vgbp run`` of the session may have switched that cache on)."""
     cfg = config.load(NAME, {**TINY, "devices": devices})
+    monkeypatch.setattr(executables, "_root", None)  # no store (an earlier test may have one on)
     with executables._without_jax_cache(), counting(monkeypatch) as counts:
         res = experiment.run(cfg)
     assert np.all(np.isfinite(res.returns))
@@ -122,6 +123,7 @@ def test_with_jax_cache_each_device_compiles_but_the_trace_is_shared(monkeypatch
     copy is compiled; the copies are lowered one after another, so the second reuses the first's
     trace (lowered at once, in two threads, both traced)."""
     cfg = config.load(NAME, {**TINY, "devices": 2})
+    monkeypatch.setattr(executables, "_root", None)
     with jax_cache(tmp_path), counting(monkeypatch) as counts:  # an empty cache: compiled
         assert executables.jax_cache_in_use()
         experiment.run(cfg)

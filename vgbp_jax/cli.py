@@ -334,12 +334,19 @@ def cmd_run(args) -> int:
         run_seconds=res.run_seconds,
         steps=steps,
         terminated=res.terminated,
+        greedy_returns=res.greedy_returns,
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
     evaluation = experiment.evaluate(res.program, res.final_state, res.hp)
     ds = results.dataset(
-        res.returns, res.seeds, attrs, evaluation, res.program.env, float(cfg["env.dt"])
+        res.returns,
+        res.seeds,
+        attrs,
+        evaluation,
+        res.program.env,
+        float(cfg["env.dt"]),
+        res.greedy_returns,
     )
     results.write_dataset(out / "results.nc", ds)
     results.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))

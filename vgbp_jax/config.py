@@ -315,6 +315,12 @@ def schema(env_name: str = "pendulum", algorithm: str = "vgbp-lstd") -> dict[str
             hi=1_000_000,
             doc="runs computed together (0: all of a device's runs; results then depend on it)",
         ),
+        "greedy_test": Setting(
+            "bool",
+            False,
+            static=True,
+            doc="after every trial, a trial of the greedy policy (no exploration, no learning)",
+        ),
         "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
         "env.name": Setting("str", "pendulum", static=True, choices=tuple(ENVS)),
     }

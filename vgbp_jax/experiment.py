@@ -79,6 +79,55 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
     return trial
 
 
+def make_rollout(env, agent: Agent, steps: int) -> Callable:
+    """A trial of ``agent``'s greedy policy (no exploration, no learning) from start state
+    ``start``: (states (steps + 1, d), actions (steps, n_a), rewards (steps,)); inert after a
+    terminal state (the state held, no reward)."""
+    key = jax.random.PRNGKey(0)  # the systems are deterministic
+
+    def rollout(agent_state, hp, start):
+        env_p = hp["env"]
+        obs, env_state = env.reset(key, env_p, start)
+
+        def step(carry, _):
+            obs, env_state, alive = carry
+            a = jnp.clip(agent.greedy(agent_state, obs, hp), -env_p.a_max, env_p.a_max)
+            obs_next, env_state_next, r, _, info = env.step(key, env_state, a, env_p)
+            terminal = info.get("terminal", jnp.zeros((), bool))
+            # after a terminal state the trial is over: hold the state, no reward
+            obs_next = jnp.where(alive, obs_next, obs)
+            env_state = jax.tree.map(
+                lambda new, old: jnp.where(alive, new, old), env_state_next, env_state
+            )
+            out = (obs_next, jnp.where(alive, a, 0.0), jnp.where(alive, r, 0.0))
+            return (obs_next, env_state, alive & ~terminal), out
+
+        carry = (obs, env_state, jnp.ones((), bool))
+        _, (s, a, r) = jax.lax.scan(step, carry, None, length=steps)
+        return jnp.concatenate([obs[None], s]), a, r
+
+    return rollout
+
+
+def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
+    """The trial of ``make_trial``; with ``static["greedy_test"]`` followed by a trial of the
+    greedy policy just learned, from the trial's start state, which changes nothing (its
+    return is the third output, else None): the learning curve of the policy itself, without
+    the exploration, as [6] and public MLAC code report it."""
+    learn = make_trial(env, agent, static["env.steps"])
+    test = static.get("greedy_test", False)
+    rollout = make_rollout(env, agent, static["env.steps"]) if test else None
+
+    def trial(agent_state, key, index, hp):
+        agent_state, (ret, terminated) = learn(agent_state, key, index, hp)
+        if not test:
+            return agent_state, (ret, terminated, None)
+        _, _, rewards = rollout(agent_state, hp, index)
+        return agent_state, (ret, terminated, jnp.sum(rewards))
+
+    return trial
+
+
 @dataclasses.dataclass(frozen=True)
 class Program:
     """A compiled-on-demand batched experiment for one set of static settings."""
@@ -87,12 +136,14 @@ class Program:
     env: Any
     agent: Agent
     fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], terminated[R, trials],
-    #               final agent states), for the runs of one device
+    #               greedy-test returns[R, trials] or None, final agent states), for the runs
+    #               of one device
     devices: tuple = ()  # the devices that share the runs (empty: the default device)
     # For a run with progress reports, the same computation in pieces (see ``run_batch``):
     start: Callable | None = None  # jitted (seeds, hp) -> (initial agent states, trial keys)
     chunk: Callable | None = None  # jitted (states, trial keys, hp, first) -> (returns[R, c],
-    #               terminated[R, c], states) for trials first .. first + c - 1
+    #               terminated[R, c], greedy-test returns or None, states) for trials
+    #               first .. first + c - 1
     on_trial: Callable[[int, int], None] | None = None  # (trials done, trials) after each chunk
     progress_chunk: int = 1  # trials per chunk
 
@@ -150,9 +201,9 @@ def build(
     """
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
-    trials, steps = static["trials"], static["env.steps"]
+    trials = static["trials"]
     micro = static.get("micro_batch", 0)
-    trial = jax.vmap(make_trial(env, agent, steps), in_axes=(0, 0, None, 0))
+    trial = jax.vmap(with_greedy_test(env, agent, static), in_axes=(0, 0, None, 0))
 
     def begin(seeds, hp):
         """The runs' initial agent states and their trial keys, (trials, R, key) ."""
@@ -169,8 +220,9 @@ def build(
             i, keys = xs
             return trial(state, keys, i, hp)
 
-        state, (returns, terminated) = jax.lax.scan(body, state, (indices, trial_keys))
-        return returns.T, terminated.T, state
+        state, outs = jax.lax.scan(body, state, (indices, trial_keys))
+        returns, terminated, greedy = (None if x is None else x.T for x in outs)
+        return returns, terminated, greedy, state
 
     def batch(seeds, hp, group):
         del group
@@ -244,28 +296,8 @@ def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
     """Greedy policy map and greedy trajectories of every run's agent ``state``."""
     env, agent, steps = prog.env, prog.agent, prog.steps
     starts = getattr(env, "start_states", 1)
-    key = jax.random.PRNGKey(0)  # the systems are deterministic
 
-    def rollout(agent_state, hp, start):
-        env_p = hp["env"]
-        obs, env_state = env.reset(key, env_p, start)
-
-        def step(carry, _):
-            obs, env_state, alive = carry
-            a = jnp.clip(agent.greedy(agent_state, obs, hp), -env_p.a_max, env_p.a_max)
-            obs_next, env_state_next, r, _, info = env.step(key, env_state, a, env_p)
-            terminal = info.get("terminal", jnp.zeros((), bool))
-            # after a terminal state the trial is over: hold the state, no reward
-            obs_next = jnp.where(alive, obs_next, obs)
-            env_state = jax.tree.map(
-                lambda new, old: jnp.where(alive, new, old), env_state_next, env_state
-            )
-            out = (obs_next, jnp.where(alive, a, 0.0), jnp.where(alive, r, 0.0))
-            return (obs_next, env_state, alive & ~terminal), out
-
-        carry = (obs, env_state, jnp.ones((), bool))
-        _, (s, a, r) = jax.lax.scan(step, carry, None, length=steps)
-        return jnp.concatenate([obs[None], s]), a, r
+    rollout = make_rollout(env, agent, steps)
 
     bounds = getattr(env, "map_bounds", None)
     grid = None
@@ -346,6 +378,7 @@ class RunResult:
     compile_seconds: float
     run_seconds: float
     program: Program
+    greedy_returns: np.ndarray | None = None  # (seeds, trials), with ``greedy_test``
 
     @property
     def seed_steps_per_second(self) -> float:
@@ -480,15 +513,16 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
             exe(state, k, part[1], f)
             for exe, state, k, part, f in zip(chunks, states, keys, parts, firsts(c), strict=True)
         ]
-        states = [out[2] for out in outs]
-        pieces.append([out[:2] for out in outs])
+        states = [out[3] for out in outs]
+        pieces.append([out[:3] for out in outs])
     report_until(len(pieces))
+
+    def joined(d: int, i: int):  # output i of device d, its chunks joined along the trials
+        chunks = [p[d][i] for p in pieces]
+        return None if chunks[0] is None else np.concatenate([np.asarray(c) for c in chunks], 1)
+
     outs = [
-        (
-            np.concatenate([np.asarray(p[d][0]) for p in pieces], axis=1),
-            np.concatenate([np.asarray(p[d][1]) for p in pieces], axis=1),
-            jax.tree.map(np.asarray, states[d]),
-        )
+        (joined(d, 0), joined(d, 1), joined(d, 2), jax.tree.map(np.asarray, states[d]))
         for d in range(len(parts))
     ]
     return compiled, t1, outs
@@ -559,7 +593,7 @@ def run_batch(
     t2 = time.perf_counter()
     # The results and final agent states on the host, without the padding runs: plain NumPy
     # pytrees whatever devices the run used.
-    returns, terminated, state = jax.tree.map(lambda x: x[:n], _gather(outs))
+    returns, terminated, greedy, state = jax.tree.map(lambda x: x[:n], _gather(outs))
     hp = jax.tree.map(lambda x: np.asarray(x)[:n], hp)
-    result = RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog)
+    result = RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog, greedy)
     return result, compiled

@@ -41,6 +41,11 @@ def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Fig
         label="95% confidence region for the mean",
     )
     ax.plot(trials, mean, color="tab:blue", lw=1.5, label="mean")
+    if summary.get("greedy_test_mean") is not None:  # greedy_test: the policy without exploration
+        greedy = np.asarray(summary["greedy_test_mean"], float)
+        ax.plot(
+            trials, greedy, color="tab:green", lw=1, label="mean, greedy policy after the trial"
+        )
     _reference_lines(ax, summary["env"])
     conv = summary.get("convergence_trial")
     if conv is not None:

@@ -85,8 +85,11 @@ def dataset(
     evaluation: Any = None,
     env: Any = None,
     dt: float | None = None,
+    greedy_returns: np.ndarray | None = None,
 ) -> xr.Dataset:
-    """Returns as an xarray Dataset with dims (seed, trial); ``seed`` holds the seed indices.
+    """Returns as an xarray Dataset with dims (seed, trial); ``seed`` holds the seed indices;
+    with ``greedy_returns`` (``greedy_test``) also ``greedy_test_returns`` (seed, trial): the
+    return of the greedy policy after each trial.
 
     With an ``evaluation`` (experiment.Evaluation) of the final agents it also holds what the
     figures of ``vgbp plot`` need: ``greedy_states`` (seed, time, state), ``greedy_actions``
@@ -102,6 +105,11 @@ def dataset(
         },
     )
     ds["returns"].attrs.update(long_name="sum of rewards per trial", units="1")
+    if greedy_returns is not None:
+        ds["greedy_test_returns"] = (("seed", "trial"), np.asarray(greedy_returns, np.float64))
+        ds["greedy_test_returns"].attrs.update(
+            long_name="return of the greedy policy after the trial (no exploration)", units="1"
+        )
     if evaluation is not None:
         _add_evaluation(ds, evaluation, env, dt)
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in attrs.items()})
@@ -168,9 +176,13 @@ def summarize(
     run_seconds: float,
     steps: int,
     terminated: np.ndarray | None = None,
+    greedy_returns: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Every key of DESIGN.md's ``summary.json``, and ``terminal_fraction``: the fraction of the
-    trials in the last 20% that ended early in a terminal state (0 for the pendulum)."""
+    trials in the last 20% that ended early in a terminal state (0 for the pendulum); with
+    ``greedy_returns`` (seed, trial; ``greedy_test``) also ``greedy_test_mean`` and
+    ``greedy_test_fail_fraction`` per trial, the share of seeds whose greedy trial returned less
+    than ``GREEDY_FAIL`` (a swing too many on the pendulum)."""
     returns = np.asarray(returns, float)
     n_seeds, n_trials = returns.shape
     mean, lo, hi = mean_ci95(returns, axis=0)
@@ -201,6 +213,18 @@ def summarize(
         "config": cfg,
         "versions": versions(),
         "terminal_fraction": terminal_fraction(terminated),
+        **({} if greedy_returns is None else greedy_summary(greedy_returns)),
+    }
+
+
+GREEDY_FAIL = -1600.0  # a failed pendulum swing-up: about 400 below the policies' usual -1100
+
+
+def greedy_summary(greedy_returns: np.ndarray) -> dict[str, list]:
+    g = np.asarray(greedy_returns, float)
+    return {
+        "greedy_test_mean": _none_if_nan(g.mean(axis=0)),
+        "greedy_test_fail_fraction": _none_if_nan((g < GREEDY_FAIL).mean(axis=0)),
     }
 
 
