@@ -309,13 +309,11 @@ def test_a_signal_prints_one_line_and_writes_nothing(tmp_path, name, status, mes
     assert time.perf_counter() - t0 < 20  # leaves without finishing the run
 
 
-def test_greedy_test_is_saved_summarised_and_drawn(tmp_path):
+def test_greedy_test_is_saved_summarised_and_drawn(finished_run, tmp_path):
     """``--set greedy_test=true``: results.nc holds ``greedy_test_returns`` (seed, trial),
     summary.json its mean and failure fraction per trial (of the same values), and the learning
-    curve draws the mean (an extra line); without it none of these."""
-    plain = tmp_path / "plain"
-    rc, _, stderr = run_main([*RUN_ARGS, "--out", str(plain)])
-    assert rc == 0, stderr
+    curve draws the mean (an extra line); without it (the module's run) none of these."""
+    plain = finished_run[0]
     out = tmp_path / "greedy"
     rc, _, stderr = run_main([*RUN_ARGS, "--set", "greedy_test=true", "--out", str(out)])
     assert rc == 0, stderr

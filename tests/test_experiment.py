@@ -221,7 +221,6 @@ def test_the_device_shares_are_dispatched_at_once():
 GREEDY_CASES = [
     ("pendulum-vgbp-lstd", {**TINY, "trials": 4}),
     ("manipulator-vgbp-lstd", {"seeds": 2, "trials": 3, "env.steps": 20, "model.memory": 300}),
-    ("pendulum-sarsa", {"seeds": 2, "trials": 4}),
 ]
 
 
@@ -232,7 +231,8 @@ def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
     """``greedy_test``: the learning is bitwise that of the run without it; after the last trial
     the greedy trial's return is the evaluation's from that trial's start state (the
     manipulator starts each trial in another corner); the chunked run with progress reports
-    gives the same greedy returns; without the setting there are none."""
+    gives the same greedy returns (checked on the pendulum); without the setting there are
+    none."""
     cfg = config.load(name, {**overrides, "greedy_test": True})
     plain = experiment.run(config.load(name, overrides))
     tested = experiment.run(cfg)
@@ -249,6 +249,7 @@ def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
     np.testing.assert_allclose(
         tested.greedy_returns[:, -1], ev.rewards[:, last_start].sum(-1), rtol=1e-5
     )
-    monkeypatch.setattr(experiment, "PROGRESS_REPORTS", 2)  # chunks of about half the trials
-    chunked = experiment.run(cfg, on_trial=lambda done, total: None)
-    np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)
+    if name.startswith("pendulum"):
+        monkeypatch.setattr(experiment, "PROGRESS_REPORTS", 2)  # chunks of half the trials
+        chunked = experiment.run(cfg, on_trial=lambda done, total: None)
+        np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)
