@@ -257,3 +257,44 @@ def test_listed_points_with_their_own_base_write_a_table(tmp_path):
     rows = (out / "table.csv").read_text().splitlines()
     assert rows[0].startswith("action.selection,") and len(rows) == 3
     assert (out / "comparison.png").stat().st_size > 5000
+
+
+def test_a_sweep_keeps_the_greedy_test_of_the_points_that_ask_for_it(tmp_path):
+    """A point with ``greedy_test`` gets its greedy returns, the same as its own run, in
+    ``results.nc`` (NaN for a point without) and in its summary; the chunk files keep them, so a
+    rerun that reuses the chunks writes the same dataset."""
+    path = tmp_path / "greedy.toml"
+    path.write_text(
+        GRID.replace('"explore.sigma" = [0.5, 2.0]\n', "").replace(
+            '"critic.lambda" = [0.0, 0.6]', '"greedy_test" = [false, true]'
+        )
+    )
+    out = tmp_path / "out"
+    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
+    assert rc == 0, err
+    spec = sweeps.load(str(path))
+    with xr.open_dataset(out / "results.nc") as ds:
+        first = ds.load()
+    g = first["greedy_test_returns"].values
+    for p in spec.points:
+        summary = json.loads((out / "points" / f"{p.index:04d}" / "summary.json").read_text())
+        if p.cfg["greedy_test"]:
+            np.testing.assert_array_equal(g[p.index], experiment.run(p.cfg).greedy_returns)
+            np.testing.assert_allclose(summary["greedy_test_mean"], g[p.index].mean(axis=0))
+        else:
+            assert np.isnan(g[p.index]).all() and "greedy_test_mean" not in summary
+    chunks = sorted((out / "chunks").glob("*.npz"))
+
+    def keys(chunk):
+        with np.load(chunk) as f:
+            return f.files
+
+    assert any("greedy" in keys(c) for c in chunks)
+    stamps = [c.stat().st_mtime_ns for c in chunks]
+    (out / "results.nc").unlink()
+    (out / "index.json").unlink()
+    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
+    assert rc == 0, err
+    assert [c.stat().st_mtime_ns for c in chunks] == stamps  # reused, not computed again
+    with xr.open_dataset(out / "results.nc") as ds:
+        xr.testing.assert_identical(ds.load(), first)

@@ -176,6 +176,7 @@ def chunk_runs(prog: experiment.Program, cfg: dict[str, Any], memory_gb: float) 
 class SweepResult:
     returns: np.ndarray  # (points, seeds, trials)
     terminated: np.ndarray
+    greedy: np.ndarray  # (points, seeds, trials): greedy-test returns, NaN without greedy_test
     programs: int  # programs compiled by this invocation
     compile_seconds: float
     run_seconds: float
@@ -218,6 +219,7 @@ def run(
     n_points = len(sweep.points)
     returns = np.full((n_points, n_seeds, trials), np.nan)
     terminated = np.zeros((n_points, n_seeds, trials), bool)
+    greedy = np.full((n_points, n_seeds, trials), np.nan)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     groups = programs(sweep)
     layout = []  # (group index, its points, its program, chunk size, chunk starts)
@@ -251,6 +253,7 @@ def run(
             if not computed_now:
                 with np.load(path) as f:
                     r, t = f["returns"], f["terminated"]
+                    gr = f["greedy"] if "greedy" in f else None
                     seconds = float(f["run_seconds"])
                 run_s += seconds  # the chunk's own compute time, from when it ran
                 group_s += seconds
@@ -271,11 +274,12 @@ def run(
                 compiled = compiled_now
                 run_s += res.run_seconds
                 group_s += res.run_seconds
-                r, t = res.returns, res.terminated
+                r, t, gr = res.returns, res.terminated, res.greedy_returns
+                extra = {} if gr is None else {"greedy": gr}
                 results.atomic_write(
                     path,
                     functools.partial(
-                        _save_chunk, returns=r, terminated=t, run_seconds=res.run_seconds
+                        _save_chunk, returns=r, terminated=t, run_seconds=res.run_seconds, **extra
                     ),
                 )
                 computed += 1
@@ -283,6 +287,8 @@ def run(
                 idx = pts[point_of[lo + j]].index
                 returns[idx, (lo + j) % n_seeds] = r[j]
                 terminated[idx, (lo + j) % n_seeds] = t[j]
+                if gr is not None:
+                    greedy[idx, (lo + j) % n_seeds] = gr[j]
             done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
             if on_chunk is not None:
                 on_chunk(done_points, n_points, computed_now)
@@ -292,6 +298,7 @@ def run(
     return SweepResult(
         returns,
         terminated,
+        greedy,
         compiled_programs,
         compile_s,
         run_s,
@@ -321,6 +328,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             run_seconds=max(float(res.point_seconds[p.index]), 1e-9),
             steps=steps,
             terminated=res.terminated[p.index],
+            greedy_returns=res.greedy[p.index] if p.cfg.get("greedy_test") else None,
         )
         summary["run_seconds_note"] = "its program's run time shared evenly over its points"
         results.write_summary(d / "summary.json", summary)
@@ -336,7 +344,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
                 "seed_steps_per_second": summary["seed_steps_per_second"],
             }
         )
-    ds = dataset(sweep, res.returns, res.terminated, seeds)
+    ds = dataset(sweep, res.returns, res.terminated, seeds, res.greedy)
     results.write_dataset(out / "results.nc", ds)
     results.atomic_write(
         out / "sensitivity.png", lambda f: plots.sensitivity(sweep.axes, entries, summaries, f)
@@ -404,9 +412,10 @@ def write_table(sweep: Sweep, entries: list[dict], out: Path) -> None:
     results.atomic_write(out / "table.md", lambda f: f.write_text("\n".join(md) + "\n"))
 
 
-def dataset(sweep: Sweep, returns, terminated, seeds) -> xr.Dataset:
+def dataset(sweep: Sweep, returns, terminated, seeds, greedy=None) -> xr.Dataset:
     """Dims (point, seed, trial), with one coordinate per axis along ``point``: a notebook gets
-    one dim per axis of a product grid with ``ds.set_index(point=list(axes)).unstack("point")``."""
+    one dim per axis of a product grid with ``ds.set_index(point=list(axes)).unstack("point")``.
+    ``greedy_test_returns`` (NaN for points without ``greedy_test``) if any point has them."""
     n_points, _, n_trials = returns.shape
     ds = xr.Dataset(
         {
@@ -426,6 +435,11 @@ def dataset(sweep: Sweep, returns, terminated, seeds) -> xr.Dataset:
             column = [v if isinstance(v, str) else json.dumps(v) for v in column]  # as text
         ds.coords[key] = ("point", np.asarray(column))
     ds["returns"].attrs.update(long_name="sum of rewards per trial")
+    if greedy is not None and not np.isnan(greedy).all():
+        ds["greedy_test_returns"] = (("point", "seed", "trial"), greedy)
+        ds["greedy_test_returns"].attrs.update(
+            long_name="return of the greedy policy after the trial (no exploration)"
+        )
     ds.attrs.update(sweep=sweep.name, experiment=sweep.base, axes=json.dumps(list(sweep.axes)))
     return ds
 
