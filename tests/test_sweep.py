@@ -235,6 +235,18 @@ experiment = "pendulum-sarsa"
 """
 
 
+SELECTION_WITH_MEMORY = '"action.selection" = "grid"\n"model.memory" = 200'
+
+
+def run_sweep(path, text: str):
+    """Write sweep file ``path`` with ``text``, run it into a folder beside it; that folder."""
+    path.write_text(text)
+    out = path.parent / "out"
+    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
+    assert rc == 0, err
+    return out
+
+
 def test_listed_points_with_their_own_base_write_a_table(tmp_path):
     """``[[sweep.points]]``: cells of a factorial, each with its own base experiment; every
     point of another static setting is its own program; table.md/.csv and comparison.png."""
@@ -242,14 +254,8 @@ def test_listed_points_with_their_own_base_write_a_table(tmp_path):
     path.write_text(LISTED)
     with pytest.raises(config.ConfigError, match="not a setting of algorithm sarsa"):
         sweeps.load(str(path))  # [sweep.set] applies to every point: Sarsa has no model
-    path.write_text(
-        LISTED.replace('"model.memory" = 200\n"model.neighbours" = 10\n', "").replace(
-            '"action.selection" = "grid"', '"action.selection" = "grid"\n"model.memory" = 200'
-        )
-    )
-    out = tmp_path / "out"
-    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
-    assert rc == 0, err
+    text = LISTED.replace('"model.memory" = 200\n"model.neighbours" = 10\n', "")
+    out = run_sweep(path, text.replace('"action.selection" = "grid"', SELECTION_WITH_MEMORY))
     index = json.loads((out / "index.json").read_text())
     assert index["mode"] == "list" and index["programs"] == 2
     table = (out / "table.md").read_text().splitlines()
@@ -264,14 +270,10 @@ def test_a_sweep_keeps_the_greedy_test_of_the_points_that_ask_for_it(tmp_path):
     ``results.nc`` (NaN for a point without) and in its summary; the chunk files keep them, so a
     rerun that reuses the chunks writes the same dataset."""
     path = tmp_path / "greedy.toml"
-    path.write_text(
-        GRID.replace('"explore.sigma" = [0.5, 2.0]\n', "").replace(
-            '"critic.lambda" = [0.0, 0.6]', '"greedy_test" = [false, true]'
-        )
+    text = GRID.replace('"explore.sigma" = [0.5, 2.0]\n', "")
+    out = run_sweep(
+        path, text.replace('"critic.lambda" = [0.0, 0.6]', '"greedy_test" = [false, true]')
     )
-    out = tmp_path / "out"
-    rc, _, err = run_main(["sweep", str(path), "--out", str(out), "--no-progress"])
-    assert rc == 0, err
     spec = sweeps.load(str(path))
     with xr.open_dataset(out / "results.nc") as ds:
         first = ds.load()
