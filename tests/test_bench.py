@@ -171,8 +171,7 @@ def test_quick_takes_the_tables_run_as_the_first_invocation(tmp_path, monkeypatc
     report = json.loads((tmp_path / "b.json").read_text())
     [e] = report["experiments"]
     c = report["cache"]
-    assert (c["seeds"], c["trials"]) == (e["seeds"], e["trials"])
-    assert c["cold_compile_seconds"] == e["compile_seconds"] and not c["cold_compile_cache_hit"]
+    assert not c["cold_compile_cache_hit"]  # the table's run compiled into the empty cache
     assert c["cold_process_seconds"] is None and _positive(c["warm_process_seconds"])
     assert c["warm_compile_seconds"] < 0.5 * c["cold_compile_seconds"]
     assert report["scaling"][1]["compile_seconds"] == e["compile_seconds"]

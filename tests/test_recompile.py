@@ -212,3 +212,18 @@ def test_hyperparameter_leaves_are_strong_float32_and_int32():
         if getattr(a, "weak_type", False)
     ]
     assert not out_weak, f"weakly typed program outputs (final state leaves): {out_weak}"
+
+
+def test_where_a_copy_would_not_run_each_device_compiles(monkeypatch):
+    """If this JAX could not move a copied executable to another device (the launch probe of
+    ``executables._copies_run`` fails), ``replicate`` refuses and each device compiles its own:
+    two compiles, the same numbers as the copy gives."""
+    cfg = config.load(NAME, {**TINY, "devices": 2})
+    monkeypatch.setattr(executables, "_root", None)
+    with executables._without_jax_cache():
+        copied = experiment.run(cfg)
+        monkeypatch.setattr(executables, "_copies_run", lambda source, target: False)
+        with counting(monkeypatch) as counts:
+            compiled = experiment.run(cfg)
+    assert counts["xla compiles"] == 2
+    np.testing.assert_array_equal(copied.returns, compiled.returns)

@@ -123,3 +123,13 @@ def test_summarize_keys_and_values():
     assert s["convergence_trial"] == convergence_ref(returns.mean(axis=0), s["final_return_mean"])
     assert s["seed_steps_per_second"] == pytest.approx(4 * 20 * 100 / 2.0)
     assert s["seeds"] == 4 and s["trials"] == 20
+
+
+def test_greedy_summary_fails_only_where_the_system_has_a_failure_level():
+    """Pendulum: the share of seeds below -1600 per trial, None where a seed's greedy return is
+    missing; the manipulator has no failure level, so only the mean."""
+    g = np.array([[-1000.0, -2000.0, np.nan], [-1700.0, -1500.0, -1200.0]])
+    out = results.greedy_summary(g, "pendulum")
+    assert out["greedy_test_fail_fraction"] == [0.5, 0.5, None]
+    assert out["greedy_test_mean"][:2] == [-1350.0, -1750.0] and out["greedy_test_mean"][2] is None
+    assert list(results.greedy_summary(g, "manipulator")) == ["greedy_test_mean"]

@@ -185,12 +185,26 @@ def _onto(serialised: tuple, device) -> jax.stages.Compiled:
     _prepare_kernels()
     blob, in_tree, out_tree = serialised
     unloaded, args_info, no_kwargs = _OntoDevice(io.BytesIO(blob), device).load()
-    compiled = jax.stages.Compiled(
+    return jax.stages.Compiled(
         unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
     )
-    if compiled._executable.xla_executable.local_devices() != [device]:
-        raise RuntimeError(f"executable not moved to {device}")
-    return compiled
+
+
+@functools.cache
+def _copies_run(source_id: int, target_id: int) -> bool:
+    """Whether this JAX moves a copy of an executable from device ``source_id`` onto device
+    ``target_id``: a tiny program's copy is launched there once per process. A JAX that ignored
+    the new device assignment would load the copy without complaint and refuse it only at its
+    launch ("replica is assigned to device cpu:0": measured), too late to compile instead; its
+    ``local_devices()`` names the new device either way."""
+    source, target = (next(d for d in jax.devices() if d.id == i) for i in (source_id, target_id))
+    try:
+        probe = jax.jit(lambda x: x + 1.0).lower(jax.device_put(np.zeros(2, np.float32), source))
+        (copy,) = [_onto(serialize_executable.serialize(probe.compile()), target)]
+        out = copy(jax.device_put(np.zeros(2, np.float32), target))
+        return out.devices() == {target} and np.array_equal(np.asarray(out), [1.0, 1.0])
+    except Exception:
+        return False
 
 
 def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
@@ -198,7 +212,12 @@ def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax
     compiling again: the machine code is the same for every host device, so a copy computes
     bitwise what a compilation for its device does (tested), and a two-device run compiles
     once instead of twice. Not for an executable loaded from JAX's persistent cache (see the
-    module docstring: its copies lack their kernels)."""
+    module docstring: its copies lack their kernels). Raises where this JAX cannot move a copy
+    (``_copies_run``), so that the caller compiles instead."""
+    (source,) = compiled._executable.xla_executable.local_devices()
+    devices = list(devices)
+    if not all(_copies_run(source.id, d.id) for d in devices):
+        raise RuntimeError("this JAX does not move a copied executable to another device")
     serialised = serialize_executable.serialize(compiled)
     return [_onto(serialised, d) for d in devices]
 

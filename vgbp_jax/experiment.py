@@ -401,20 +401,26 @@ def _compile_each(fn: Callable, parts: list, recipe: str | None = None) -> list:
     once, for the first share's device, and copied to the others (``executables.replicate``):
     compiling a copy per device, even concurrently, took 8.1 s against 5 s for one (measured,
     VGBP-LSTD on two devices, cold). Where JAX's cache may have supplied the compilation, which
-    cannot be copied, each device's copy is compiled, concurrently (outside the GIL)."""
+    cannot be copied, or this JAX cannot move a copy, each device's copy is compiled,
+    concurrently (XLA compiles outside the GIL)."""
+
+    def concurrently(lowered: list) -> list:
+        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+            return list(pool.map(lambda low: low.compile(), lowered))
 
     def compile_fresh() -> list:
-        first = fn.lower(*parts[0]).compile()
+        # Lowered one after another: the later ones reuse the first's trace (two threads tracing
+        # at once would both trace, under the GIL).
+        first = fn.lower(*parts[0])
         if len(parts) == 1:
-            return [first]
-        if not executables.jax_cache_in_use():
-            with contextlib.suppress(Exception):  # a JAX without these internals: compile each
-                return [first, *executables.replicate(first, map(executables.device_of, parts[1:]))]
-        # Lowered one after another: the first reuses the trace above (two threads tracing at
-        # once would both trace, under the GIL).
-        lowered = [fn.lower(*part) for part in parts[1:]]
-        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            return [first, *pool.map(lambda low: low.compile(), lowered)]
+            return [first.compile()]
+        if executables.jax_cache_in_use():
+            return concurrently([first, *(fn.lower(*part) for part in parts[1:])])
+        compiled = first.compile()
+        with contextlib.suppress(Exception):  # a JAX without these internals: compile each
+            devices = [executables.device_of(part) for part in parts[1:]]
+            return [compiled, *executables.replicate(compiled, devices)]
+        return [compiled, *concurrently([fn.lower(*part) for part in parts[1:]])]
 
     return executables.compile_all(compile_fresh, parts, recipe)
 
@@ -496,7 +502,7 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
     if begun is None:
         begun = _execute(starts, parts)
     states, keys = [b[0] for b in begun], [b[1] for b in begun]
-    pieces: list = []  # per chunk: per device (returns, terminated)
+    pieces: list = []  # per chunk: per device (returns, terminated, greedy-test returns or None)
     reported = 0  # chunks whose results have arrived
 
     def report_until(done_chunks: int) -> None:

@@ -181,8 +181,7 @@ def summarize(
     """Every key of DESIGN.md's ``summary.json``, and ``terminal_fraction``: the fraction of the
     trials in the last 20% that ended early in a terminal state (0 for the pendulum); with
     ``greedy_returns`` (seed, trial; ``greedy_test``) also ``greedy_test_mean`` and
-    ``greedy_test_fail_fraction`` per trial, the share of seeds whose greedy trial returned less
-    than ``GREEDY_FAIL`` (a swing too many on the pendulum)."""
+    ``greedy_test_fail_fraction`` per trial (``greedy_summary``)."""
     returns = np.asarray(returns, float)
     n_seeds, n_trials = returns.shape
     mean, lo, hi = mean_ci95(returns, axis=0)
@@ -213,19 +212,28 @@ def summarize(
         "config": cfg,
         "versions": versions(),
         "terminal_fraction": terminal_fraction(terminated),
-        **({} if greedy_returns is None else greedy_summary(greedy_returns)),
+        **({} if greedy_returns is None else greedy_summary(greedy_returns, cfg["env.name"])),
     }
 
 
-GREEDY_FAIL = -1600.0  # a failed pendulum swing-up: about 400 below the policies' usual -1100
+# A failed greedy trial, per system: on the pendulum a swing-up that needs a swing too many
+# (about 400 below the learned policies' usual -1100). None for the manipulator, whose returns
+# have no such gap (-3000 to -4500 when it works, -40,000 per terminal step).
+GREEDY_FAIL = {"pendulum": -1600.0}
 
 
-def greedy_summary(greedy_returns: np.ndarray) -> dict[str, list]:
+def greedy_summary(greedy_returns: np.ndarray, env: str) -> dict[str, list]:
+    """The greedy-test mean per trial and, where the system has a failure level (GREEDY_FAIL),
+    the share of seeds below it; None where a seed's greedy return is missing (NaN: a sweep
+    resumed from chunks computed without it)."""
     g = np.asarray(greedy_returns, float)
-    return {
-        "greedy_test_mean": _none_if_nan(g.mean(axis=0)),
-        "greedy_test_fail_fraction": _none_if_nan((g < GREEDY_FAIL).mean(axis=0)),
-    }
+    out = {"greedy_test_mean": _none_if_nan(g.mean(axis=0))}
+    if env in GREEDY_FAIL:
+        failed = (g < GREEDY_FAIL[env]).mean(axis=0)
+        out["greedy_test_fail_fraction"] = _none_if_nan(
+            np.where(np.isnan(g).any(axis=0), np.nan, failed)
+        )
+    return out
 
 
 def terminal_fraction(terminated: np.ndarray | None) -> float:
