@@ -169,12 +169,7 @@ def _bench(args: argparse.Namespace, plan: Plan | None) -> int:
     for row in scaling:
         row["speedup_vs_reference"] = row["seed_steps_per_second"] / ref_speed
     first = next((e for e in experiments if e["name"] == SCALED), None) if quick_cache else None
-    processes = "1 fresh process" if first else "2 fresh processes"
-    seeds, trials = (
-        (first["seeds"], first["trials"]) if first else (plan.cache_seeds, plan.cache_trials)
-    )
-    say(f"warm-cache check: {processes}, {seeds} seeds x {trials}")
-    cache_check = measure_cache(plan, first)
+    cache_check = measure_cache(plan, say, first)
 
     report = {
         "quick": bool(args.quick),
@@ -380,17 +375,22 @@ def measure_reference(trials: int) -> dict[str, Any]:
     }
 
 
-def measure_cache(plan: Plan, first: dict[str, Any] | None = None) -> dict[str, Any]:
+def measure_cache(
+    plan: Plan, say: Callable[[str], None], first: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Cold and warm compile seconds of two fresh ``vgbp run`` processes sharing a new cache; or,
     given ``first`` (the experiment table's run of the same experiment, which compiled into the
     user's cache), of that run and one fresh process of its shape using that cache."""
+    seeds, trials = _cache_shape(plan, first)
+    processes = "1 fresh process" if first else "2 fresh processes"
+    say(f"warm-cache check: {processes}, {seeds} seeds x {trials}")
     if first is not None:
         with tempfile.TemporaryDirectory(prefix="vgbp-bench-") as tmp:
             warm = _cli_run(plan, Path(tmp) / "warm", dict(os.environ), first)
         return {
             "experiment": SCALED,
-            "seeds": first["seeds"],
-            "trials": first["trials"],
+            "seeds": seeds,
+            "trials": trials,
             "cold_compile_seconds": first["compile_seconds"],
             "cold_compile_cache_hit": first["compile_cache_hit"],
             "warm_compile_seconds": warm["compile_seconds"],
@@ -407,8 +407,8 @@ def measure_cache(plan: Plan, first: dict[str, Any] | None = None) -> dict[str, 
         warm = _cli_run(plan, Path(tmp) / "warm", env)
     return {
         "experiment": SCALED,
-        "seeds": plan.cache_seeds,
-        "trials": plan.cache_trials,
+        "seeds": seeds,
+        "trials": trials,
         "cold_compile_seconds": cold["compile_seconds"],
         "cold_compile_cache_hit": False,
         "warm_compile_seconds": warm["compile_seconds"],
@@ -419,14 +419,17 @@ def measure_cache(plan: Plan, first: dict[str, Any] | None = None) -> dict[str, 
     }
 
 
+def _cache_shape(plan: Plan, row: dict[str, Any] | None) -> tuple[int, int]:
+    """Seeds and trials of the cache check: an experiment-table ``row``'s, else the plan's."""
+    return (row["seeds"], row["trials"]) if row else (plan.cache_seeds, plan.cache_trials)
+
+
 def _cli_run(
     plan: Plan, out: Path, env: dict[str, str], shape: dict[str, Any] | None = None
 ) -> dict[str, float]:
     """A fresh ``vgbp run`` process of ``plan``'s cache check (or of ``shape``'s seeds, trials
     and devices, an experiment-table row)."""
-    seeds, trials = (
-        (shape["seeds"], shape["trials"]) if shape else (plan.cache_seeds, plan.cache_trials)
-    )
+    seeds, trials = _cache_shape(plan, shape)
     argv = [sys.executable, "-m", "vgbp_jax.cli", "run", SCALED, "--no-progress", "--out", str(out)]
     argv += ["--seeds", str(seeds), "--trials", str(trials)]
     argv += ["--devices", str(shape["devices"] if shape else plan.devices)]

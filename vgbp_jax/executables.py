@@ -191,16 +191,15 @@ def _onto(serialised: tuple, device) -> jax.stages.Compiled:
 
 
 @functools.cache
-def _copies_run(source_id: int, target_id: int) -> bool:
-    """Whether this JAX moves a copy of an executable from device ``source_id`` onto device
-    ``target_id``: a tiny program's copy is launched there once per process. A JAX that ignored
-    the new device assignment would load the copy without complaint and refuse it only at its
+def _copies_run(source, target) -> bool:
+    """Whether this JAX moves a copy of an executable from device ``source`` onto device
+    ``target``: a tiny program's copy is launched there once per process. A JAX that ignored the
+    new device assignment would load the copy without complaint and refuse it only at its
     launch ("replica is assigned to device cpu:0": measured), too late to compile instead; its
     ``local_devices()`` names the new device either way."""
-    source, target = (next(d for d in jax.devices() if d.id == i) for i in (source_id, target_id))
     try:
         probe = jax.jit(lambda x: x + 1.0).lower(jax.device_put(np.zeros(2, np.float32), source))
-        (copy,) = [_onto(serialize_executable.serialize(probe.compile()), target)]
+        copy = _onto(serialize_executable.serialize(probe.compile()), target)
         out = copy(jax.device_put(np.zeros(2, np.float32), target))
         return out.devices() == {target} and np.array_equal(np.asarray(out), [1.0, 1.0])
     except Exception:
@@ -216,7 +215,7 @@ def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax
     (``_copies_run``), so that the caller compiles instead."""
     (source,) = compiled._executable.xla_executable.local_devices()
     devices = list(devices)
-    if not all(_copies_run(source.id, d.id) for d in devices):
+    if not all(_copies_run(source, d) for d in devices):
         raise RuntimeError("this JAX does not move a copied executable to another device")
     serialised = serialize_executable.serialize(compiled)
     return [_onto(serialised, d) for d in devices]

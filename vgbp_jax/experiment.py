@@ -524,8 +524,10 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
     report_until(len(pieces))
 
     def joined(d: int, i: int):  # output i of device d, its chunks joined along the trials
-        chunks = [p[d][i] for p in pieces]
-        return None if chunks[0] is None else np.concatenate([np.asarray(c) for c in chunks], 1)
+        per_chunk = [p[d][i] for p in pieces]
+        if per_chunk[0] is None:
+            return None
+        return np.concatenate([np.asarray(x) for x in per_chunk], axis=1)
 
     outs = [
         (joined(d, 0), joined(d, 1), joined(d, 2), jax.tree.map(np.asarray, states[d]))
