@@ -229,3 +229,27 @@ def test_a_replicated_program_runs_on_its_device_and_computes_what_its_own_compi
     np.testing.assert_array_equal(out, compiled0(x0))
     with pytest.raises(Exception, match="device"):
         copy(x0)  # the copy belongs to its device only
+
+
+@pytest.mark.parametrize("where", ["copy probe", "stored entry"])
+def test_a_sigterm_inside_a_fallback_is_not_swallowed(store, monkeypatch, where):
+    """The command line's SIGTERM handler raises ``cli.Terminated`` wherever the main thread is.
+    The fallbacks that turn a failed copy or an unreadable entry into a compilation must let it
+    through, or the run goes on to the end and leaves with status 0 (measured in CI: the signal
+    arrived while the copy was probed)."""
+    from vgbp_jax import cli
+
+    def terminated(*args):
+        raise cli.Terminated
+
+    device = jax.devices()[0]
+    if where == "copy probe":
+        monkeypatch.setattr(executables, "_onto", terminated)
+        with pytest.raises(cli.Terminated):
+            executables._copies_run.__wrapped__(device, device)
+    else:
+        cfg = config.load(NAME, {**TINY, "devices": 1})
+        experiment.run(cfg)  # writes the entry
+        monkeypatch.setattr(executables, "_load", terminated)
+        with pytest.raises(cli.Terminated):
+            experiment.run(cfg)

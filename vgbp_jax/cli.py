@@ -405,8 +405,10 @@ def _usage_error(exc: Exception) -> int:
     return 2
 
 
-class Terminated(Exception):
-    """SIGTERM arrived: stop like Ctrl-C does."""
+class Terminated(BaseException):
+    """SIGTERM arrived: stop like Ctrl-C does. A ``BaseException``, like ``KeyboardInterrupt``:
+    the fallbacks that catch ``Exception`` (a failed copy of an executable, an unreadable stored
+    one) must not swallow it, or the run would go on to the end (measured: status 0 in CI)."""
 
 
 def _on_sigterm(signum, frame) -> None:
