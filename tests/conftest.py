@@ -20,6 +20,15 @@ import numpy as np
 import pytest
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_configure(config):
+    """Under pytest-xdist (the README's test command) pytest-benchmark cannot time anything and
+    warns so in every run: tell it that timing is off (a ``benchmark`` test selected there runs
+    its function once, untimed). Before pytest-benchmark's own hook reads the option."""
+    if config.getoption("dist", "no") != "no" or os.environ.get("PYTEST_XDIST_WORKER"):
+        config.option.benchmark_disable = True
+
+
 @pytest.fixture
 def x64():
     """Compute in float64 inside the test; the global setting is restored afterwards."""
