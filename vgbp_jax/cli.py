@@ -12,10 +12,13 @@ Bad input exits with status 2 and one line on stderr, before anything is compile
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import importlib
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -289,10 +292,19 @@ def cmd_run(args) -> int:
 
     _setup_jax(args)
 
-    from vgbp_jax import experiment, plots, results
+    from vgbp_jax import experiment
 
     trials = cfg["trials"]
     bar = None
+    # The writers' imports (xarray with pandas, matplotlib: 0.6-1.2 s) are not needed before the
+    # run ends: they happen in a thread while the devices compute, where the main thread only
+    # waits.
+    writers = threading.Thread(target=_import, args=WRITERS, daemon=True)
+
+    def compiled():
+        writers.start()
+        if not args.no_progress:
+            start_bar()
 
     def start_bar():
         # Created once compilation is done, so its rate and time left describe the run itself.
@@ -308,11 +320,14 @@ def cmd_run(args) -> int:
         res = experiment.run(
             cfg,
             on_trial=None if args.no_progress else on_trial,
-            on_compiled=None if args.no_progress else start_bar,
+            on_compiled=compiled,
         )
     finally:
         if bar is not None:
             bar.close()
+    if writers.is_alive():
+        writers.join()
+    from vgbp_jax import plots, results
 
     bad = ~np.isfinite(res.returns)
     if bad.any():
@@ -365,6 +380,15 @@ def cmd_run(args) -> int:
         f"wrote {out}"
     )
     return 0
+
+
+WRITERS = ("vgbp_jax.results", "vgbp_jax.plots")  # what writes a run's files
+
+
+def _import(*modules: str) -> None:
+    for name in modules:
+        with contextlib.suppress(Exception):  # the main thread's import then says what failed
+            importlib.import_module(name)
 
 
 def cache_dir() -> Path:
