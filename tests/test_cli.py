@@ -309,6 +309,31 @@ def test_a_signal_prints_one_line_and_writes_nothing(tmp_path, name, status, mes
     assert time.perf_counter() - t0 < 20  # leaves without finishing the run
 
 
+@pytest.mark.parametrize(
+    ("error", "status", "message"),
+    [(KeyboardInterrupt, 130, "interrupted"), (cli.Terminated, 143, "terminated")],
+)
+def test_a_signal_during_the_start_up_imports_is_heard_too(monkeypatch, error, status, message):
+    """Ctrl-C or SIGTERM while the command still imports JAX (about a second): the same one
+    line and status as later on, not a traceback (the handlers once began after the imports)."""
+
+    def interrupted(requested):  # the call just before JAX's import
+        raise error
+
+    def leave(text, code):
+        raise SystemExit((text, code))
+
+    monkeypatch.setattr(cli, "host_devices", interrupted)
+    monkeypatch.setattr(cli, "_leave", leave)
+    try:  # caught here, whatever it is: an escaping KeyboardInterrupt would stop pytest itself
+        cli.main(["run", NAME, "--no-progress"])
+        left = None
+    except BaseException as exc:
+        left = exc
+    assert isinstance(left, SystemExit), repr(left)
+    assert left.code == (f"{message}; no results written", status)
+
+
 def test_greedy_test_is_saved_summarised_and_drawn(finished_run, tmp_path):
     """``--set greedy_test=true``: results.nc holds ``greedy_test_returns`` (seed, trial),
     summary.json its mean and failure fraction per trial (of the same values), and the learning

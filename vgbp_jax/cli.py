@@ -450,6 +450,21 @@ def _leave(message: str, status: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line. Ctrl-C or SIGTERM at any point, the imports included (JAX's takes a
+    second), leaves with one line and the signal's status."""
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        _leave("interrupted; no results written", 130)
+    except Terminated:
+        _leave("terminated; no results written", 128 + signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 1  # not reached
+
+
+def _main(argv: list[str] | None) -> int:
     import matplotlib
 
     matplotlib.use("Agg")  # the command line writes figure files; it never needs a display
@@ -460,19 +475,11 @@ def main(argv: list[str] | None = None) -> int:
     host_devices(getattr(args, "devices", None) or 0)
     from vgbp_jax import config  # imports JAX: after the device flag is set
 
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}
     try:
-        commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}
         return commands[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
-    except KeyboardInterrupt:
-        _leave("interrupted; no results written", 130)
-    except Terminated:
-        _leave("terminated; no results written", 128 + signal.SIGTERM)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    return 1  # not reached
 
 
 def entry() -> None:
