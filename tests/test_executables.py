@@ -128,25 +128,43 @@ def test_only_unused_folders_of_other_source_versions_are_removed(store, monkeyp
 
 
 def test_the_key_tells_programs_apart():
-    """Another recipe, input shape, dtype, device or JAX setting: another key."""
+    """Another recipe, input shape, dtype or JAX setting: another key. The device a share is on,
+    and how many equal shares there are, do not change the program of a share."""
     devices = jax.devices()
     x, y = np.zeros((2, 3), np.float32), np.zeros((4, 3), np.float32)
     base = executables._key("a", [(x,)])
-    assert executables._key("a", [(x.copy(),)]) == base
+    same = [
+        executables._key("a", [(x.copy(),)]),
+        executables._key("a", [(jax.device_put(x, devices[0]),)]),
+        executables._key("a", [(x,), (x,)]),
+        executables._key("a", [(jax.device_put(x, devices[-1]),)]),
+    ]
+    assert set(same) == {base}
     others = [
         executables._key("b", [(x,)]),
         executables._key("a", [(y,)]),
         executables._key("a", [(x.astype(np.int32),)]),
-        executables._key("a", [(jax.device_put(x, devices[0]),)]),
-        executables._key("a", [(x,), (x,)]),
+        executables._key("a", [(x,), (y,)]),
     ]
     with jax.enable_x64(True):
         others.append(executables._key("a", [(x,)]))
     with jax.threefry_partitionable(False):
         others.append(executables._key("a", [(x,)]))
-    if len(devices) > 1:
-        others.append(executables._key("a", [(jax.device_put(x, devices[1]),)]))
     assert len({base, *others}) == len(others) + 1
+
+
+def test_a_run_on_one_device_loads_the_entry_of_a_run_on_two(store, monkeypatch):
+    """One seed on one device is one share of a micro-batch, as each device's share of a
+    two-device run of two seeds is: the same program, loaded from that run's entry (no trace),
+    and the seed's numbers are the same."""
+    if len(jax.devices()) < 2:
+        pytest.skip("needs two devices")
+    two, counts = counted_run(monkeypatch, config.load(NAME, {**TINY, "devices": 2}))
+    assert counts == {"traces": 1}
+    alone, counts = counted_run(monkeypatch, config.load(NAME, {**TINY, "seeds": 1, "seed": 1}))
+    assert counts == {"hits": 1}
+    assert len(entries(store)) == 1
+    np.testing.assert_array_equal(alone.returns[0], two.returns[1])
 
 
 def test_a_program_that_cannot_be_stored_still_runs(store):

@@ -516,12 +516,13 @@ def format_report(report: dict[str, Any]) -> str:
         + (f"; batched VGBP-LSTD is {speedup:,.1f}x faster" if speedup else ""),
         "",
         f"scaling ({SCALED}):",
-        f"{'runs':>6} {'trials':>6} {'dev':>3} {'compile s':>9} {'run s':>7} {'seed-steps/s':>13} "
-        f"{'vs ref':>8}",
+        f"{'runs':>6} {'trials':>6} {'dev':>3} {'compile s':>9} {'cached':>6} {'run s':>7} "
+        f"{'seed-steps/s':>13} {'vs ref':>8}",
     ]
     for r in report["scaling"]:
         lines.append(
             f"{r['runs']:>6} {r['trials']:>6} {r['devices']:>3} {r['compile_seconds']:>9.2f} "
+            f"{'yes' if r['compile_cache_hit'] else 'no':>6} "
             f"{r['run_seconds']:>7.2f} {r['seed_steps_per_second']:>13,.0f} "
             f"{r['speedup_vs_reference']:>7,.1f}x"
         )

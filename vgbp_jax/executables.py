@@ -4,8 +4,9 @@ JAX's persistent compilation cache skips XLA's compilation, but it finds a progr
 its lowered module, so every run still traces and lowers the program first: 0.7 s of a warm
 ``vgbp run pendulum-vgbp-lstd``, and 0.3 s more for its evaluation program (measured). This store
 finds a program by what built it instead: a description of the program from the caller (its
-static settings), the shapes and dtypes of its inputs, the devices, the JAX version and flags, and
-a hash of this package's source, and keeps the serialised executable
+static settings), the shapes and dtypes of one device's share of its inputs (not the devices,
+nor how many share the runs), the JAX version and flags, and a hash of this package's source,
+and keeps the serialised executable
 (``jax.experimental.serialize_executable``) with the pytree structures of its inputs and outputs.
 
 Only programs without host callbacks can be kept (a callback is a Python object inside the
@@ -81,14 +82,12 @@ def source_hash() -> str:
 
 
 def _signature(args: Any) -> list:
-    """The inputs as the executable sees them: tree structure, shapes, dtypes and device."""
+    """The inputs as the executable sees them: tree structure, shapes and dtypes. Not their
+    device: an entry is loaded onto whichever device each share is on."""
     leaves, tree = jax.tree.flatten(args)
-    devices = [
-        sorted(d.id for d in x.devices()) if isinstance(x, jax.Array) else None for x in leaves
-    ]
     dtypes = [x.dtype if hasattr(x, "dtype") else np.result_type(x) for x in leaves]
     avals = [(list(np.shape(x)), str(t)) for x, t in zip(leaves, dtypes, strict=True)]
-    return [str(tree), avals, devices]
+    return [str(tree), avals]
 
 
 # JAX settings that cannot change what a program computes: the caches' own, logging, timeouts.
@@ -118,7 +117,10 @@ def _key(recipe: str, parts: Sequence[Any]) -> str:
     backend = jax.devices()[0]
     described = {
         "recipe": recipe,
-        "inputs": [_signature(p) for p in parts],
+        # The distinct share signatures (one: the shares are equal), not one per share: the
+        # program of a share does not depend on how many there are, so 10 seeds on one device
+        # load the entry of 20 seeds on two.
+        "inputs": sorted({json.dumps(_signature(p)) for p in parts}),
         "jax": [jax.__version__, jaxlib.__version__],
         "settings": _jax_settings(),
         "platform": [
