@@ -25,6 +25,7 @@ cache directory, like JAX's cache).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import hashlib
@@ -220,7 +221,17 @@ def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax
     if not all(_copies_run(source, d) for d in devices):
         raise RuntimeError("this JAX does not move a copied executable to another device")
     serialised = serialize_executable.serialize(compiled)
-    return [_onto(serialised, d) for d in devices]
+    return _onto_each(serialised, devices)
+
+
+def _onto_each(serialised: tuple, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
+    """``_onto`` for each of ``devices``, concurrently: XLA deserialises outside the GIL (two
+    devices: 0.20-0.29 s against 0.29-0.45 s one after the other, measured for VGBP-LSTD)."""
+    _prepare_kernels()  # here, not in two threads at once
+    if len(devices) == 1:
+        return [_onto(serialised, devices[0])]
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        return list(pool.map(functools.partial(_onto, serialised), devices))
 
 
 def jax_cache_in_use() -> bool:
@@ -229,9 +240,9 @@ def jax_cache_in_use() -> bool:
     return bool(cfg.jax_enable_compilation_cache and cfg.jax_compilation_cache_dir)
 
 
-def _load(path: Path, device) -> jax.stages.Compiled:
+def _load(path: Path, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
     with path.open("rb") as f:
-        return _onto(pickle.load(f), device)
+        return _onto_each(pickle.load(f), devices)
 
 
 STALE_DAYS = 7  # a folder of another source version unused this long is removed
@@ -292,7 +303,7 @@ def compile_all(
     try:
         path = _root / source_hash() / f"{_key(recipe, parts)}.pkl"
         if path.is_file():
-            loaded = [_load(path, device_of(part)) for part in parts]
+            loaded = _load(path, [device_of(part) for part in parts])
             for _ in loaded:
                 jax.monitoring.record_event(HIT_EVENT)
             return loaded
