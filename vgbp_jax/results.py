@@ -78,6 +78,9 @@ def convergence_trial(returns_mean: np.ndarray, final: float, window: int = 5) -
     return k if k <= len(r) else None
 
 
+GREEDY_TEST_NAME = "return of the greedy policy after the trial (no exploration)"
+
+
 def dataset(
     returns: np.ndarray,
     seeds: np.ndarray,
@@ -107,9 +110,7 @@ def dataset(
     ds["returns"].attrs.update(long_name="sum of rewards per trial", units="1")
     if greedy_returns is not None:
         ds["greedy_test_returns"] = (("seed", "trial"), np.asarray(greedy_returns, np.float64))
-        ds["greedy_test_returns"].attrs.update(
-            long_name="return of the greedy policy after the trial (no exploration)", units="1"
-        )
+        ds["greedy_test_returns"].attrs.update(long_name=GREEDY_TEST_NAME, units="1")
     if evaluation is not None:
         _add_evaluation(ds, evaluation, env, dt)
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in attrs.items()})

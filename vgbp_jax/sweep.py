@@ -437,9 +437,7 @@ def dataset(sweep: Sweep, returns, terminated, seeds, greedy=None) -> xr.Dataset
     ds["returns"].attrs.update(long_name="sum of rewards per trial")
     if greedy is not None and not np.isnan(greedy).all():
         ds["greedy_test_returns"] = (("point", "seed", "trial"), greedy)
-        ds["greedy_test_returns"].attrs.update(
-            long_name="return of the greedy policy after the trial (no exploration)"
-        )
+        ds["greedy_test_returns"].attrs.update(long_name=results.GREEDY_TEST_NAME)
     ds.attrs.update(sweep=sweep.name, experiment=sweep.base, axes=json.dumps(list(sweep.axes)))
     return ds
 
