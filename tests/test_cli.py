@@ -255,6 +255,24 @@ def test_the_compilation_cache_is_used_unless_disabled(tmp_path):
         assert written == (not flag)  # the compiled program is kept only with the cache on
 
 
+def test_the_writers_heavy_imports_wait_for_the_run(tmp_path):
+    """xarray, pandas, SciPy and matplotlib (0.5-1 s) are imported while the run computes, not on
+    the main thread before it: a fresh process whose run is stubbed out lists what was imported
+    when the run was reached."""
+    script = f"""
+import sys
+from vgbp_jax import cli, experiment
+def run(*args, **kwargs):
+    print(sorted(m for m in ("xarray", "pandas", "scipy", "matplotlib") if m in sys.modules))
+    raise SystemExit(0)
+experiment.run = run
+cli.main(["run", "pendulum-vgbp-lstd", "--no-progress", "--out", {str(tmp_path / "out")!r}])
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
 def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch):
     from vgbp_jax import experiment
 

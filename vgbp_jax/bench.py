@@ -566,14 +566,14 @@ def plot_scaling(report: dict[str, Any], path: Path) -> None:
 
 
 def _write_outputs(report: dict[str, Any], json_path: Path | None, plot: Path | None) -> None:
-    from vgbp_jax import results
+    from vgbp_jax import files
 
     if plot is not None:
-        results.atomic_write(plot, lambda p: plot_scaling(report, p))
+        files.atomic_write(plot, lambda p: plot_scaling(report, p))
         report.setdefault("files", {})["plot"] = str(plot)
     if json_path is not None:
         text = json.dumps(report, indent=2) + "\n"
-        results.atomic_write(json_path, lambda p: p.write_text(text))
+        files.atomic_write(json_path, lambda p: p.write_text(text))
     written = [str(p) for p in (json_path, plot) if p is not None]
     if written:
         print(f"wrote {', '.join(written)}")

@@ -143,21 +143,21 @@ def cmd_plot(args) -> int:
     if not args.out.parent.is_dir():
         raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
 
-    from vgbp_jax import plots, results
+    from vgbp_jax import files, plots, results
 
     summaries = [results.load_summary(d) for d in args.dirs]
     datasets = [results.open_results(d) for d in args.dirs]
     for d, ds in zip(args.dirs, datasets, strict=True):
         if args.seed is not None and args.seed not in ds.seed.values:
             raise UsageError(f"{d} has no seed {args.seed}")
-    results.atomic_write(args.out, lambda p: plots.comparison(summaries, p))
+    files.atomic_write(args.out, lambda p: plots.comparison(summaries, p))
     written = [str(args.out)]
     figures = {"trajectory.png": ("greedy_states", plots.trajectory)}
     figures["policy_map.png"] = ("policy", plots.policy_map)
     for d, ds in zip(args.dirs, datasets, strict=True):
         for name, (needs, draw) in figures.items():
             if needs in ds:
-                results.atomic_write(d / name, functools.partial(_draw, draw, ds, args.seed))
+                files.atomic_write(d / name, functools.partial(_draw, draw, ds, args.seed))
                 written.append(str(d / name))
         ds.close()
     print(f"wrote {', '.join(written)}")
@@ -276,9 +276,9 @@ def _run_config(args) -> dict:
 
 
 def _check_out(out: Path, force: bool) -> None:
-    from vgbp_jax import results
+    from vgbp_jax import files  # not results: its xarray import waits for the run (cmd_run)
 
-    problem = results.out_folder_problem(out)
+    problem = files.out_folder_problem(out)
     if problem:
         raise UsageError(problem)
     if out.is_dir() and (out / "summary.json").exists() and not force:
@@ -327,7 +327,7 @@ def cmd_run(args) -> int:
             bar.close()
     if writers.is_alive():
         writers.join()
-    from vgbp_jax import plots, results
+    from vgbp_jax import files, plots, results
 
     bad = ~np.isfinite(res.returns)
     if bad.any():
@@ -364,7 +364,7 @@ def cmd_run(args) -> int:
         res.greedy_returns,
     )
     results.write_dataset(out / "results.nc", ds)
-    results.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))
+    files.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))
     results.write_summary(out / "summary.json", summary)  # last: its presence marks a whole run
     conv = summary["convergence_trial"]
     lo, hi = summary["final_return_ci95"] if summary["seeds"] > 1 else (None, None)
@@ -465,9 +465,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")  # the command line writes figure files; it never needs a display
+    _use_agg()
     try:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
@@ -480,6 +478,18 @@ def _main(argv: list[str] | None) -> int:
         return commands[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
+
+
+def _use_agg() -> None:
+    """The command line writes figure files and never needs a display: matplotlib's Agg backend.
+
+    Said through MPLBACKEND when matplotlib is not imported yet: importing it only to call ``use``
+    took 0.2 s of every start-up, before the run, where ``vgbp run`` imports it in a thread while
+    the run computes."""
+    if "matplotlib" in sys.modules:
+        sys.modules["matplotlib"].use("Agg")
+    else:
+        os.environ["MPLBACKEND"] = "Agg"
 
 
 def entry() -> None:

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import platform
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
 from scipy import special
+
+from vgbp_jax.files import atomic_write
 
 SUMMARY_KEYS = (
     "experiment",
@@ -244,37 +244,6 @@ def terminal_fraction(terminated: np.ndarray | None) -> float:
     terminated = np.asarray(terminated, bool)
     window = max(1, int(0.2 * terminated.shape[1] + 0.5))
     return float(terminated[:, -window:].mean())
-
-
-def out_folder_problem(out: Path) -> str | None:
-    """Why results cannot go into the folder ``out`` (created if missing), or None if they can:
-    ``out`` must be a folder or not exist, and its nearest existing ancestor a writable folder."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        return f"--out {out} exists and is not a directory"
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        return f"--out {out}: {parent} is not a writable directory"
-    return None
-
-
-def atomic_write(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` to a temporary file beside ``path``, then rename it into
-    place, so an interrupted write never leaves a half-written file under the final name."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are ordinary files
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:

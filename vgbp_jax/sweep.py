@@ -44,7 +44,7 @@ import jax
 import numpy as np
 import xarray as xr
 
-from vgbp_jax import config, experiment, results
+from vgbp_jax import config, experiment, files, results
 from vgbp_jax.config import ConfigError
 
 SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
@@ -276,7 +276,7 @@ def run(
                 group_s += res.run_seconds
                 r, t, gr = res.returns, res.terminated, res.greedy_returns
                 extra = {} if gr is None else {"greedy": gr}
-                results.atomic_write(
+                files.atomic_write(
                     path,
                     functools.partial(
                         _save_chunk, returns=r, terminated=t, run_seconds=res.run_seconds, **extra
@@ -346,7 +346,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
         )
     ds = dataset(sweep, res.returns, res.terminated, seeds, res.greedy)
     results.write_dataset(out / "results.nc", ds)
-    results.atomic_write(
+    files.atomic_write(
         out / "sensitivity.png", lambda f: plots.sensitivity(sweep.axes, entries, summaries, f)
     )
     write_table(sweep, entries, out)
@@ -355,7 +355,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             {**s, "algorithm": label(e["overrides"])}
             for e, s in zip(entries, summaries, strict=True)
         ]
-        results.atomic_write(out / "comparison.png", lambda f: plots.comparison(labelled, f))
+        files.atomic_write(out / "comparison.png", lambda f: plots.comparison(labelled, f))
     index = {
         "sweep": sweep.name,
         "title": sweep.title,
@@ -375,7 +375,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
         "digest": sweep.digest(),
         "versions": results.versions(),
     }
-    results.atomic_write(out / "index.json", lambda f: f.write_text(json.dumps(index, indent=2)))
+    files.atomic_write(out / "index.json", lambda f: f.write_text(json.dumps(index, indent=2)))
     return index
 
 
@@ -406,10 +406,10 @@ def write_table(sweep: Sweep, entries: list[dict], out: Path) -> None:
         )
     buf = io.StringIO()
     csv.writer(buf).writerows([head, *rows])
-    results.atomic_write(out / "table.csv", lambda f: f.write_text(buf.getvalue()))
+    files.atomic_write(out / "table.csv", lambda f: f.write_text(buf.getvalue()))
     md = [f"# {sweep.title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     md += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    results.atomic_write(out / "table.md", lambda f: f.write_text("\n".join(md) + "\n"))
+    files.atomic_write(out / "table.md", lambda f: f.write_text("\n".join(md) + "\n"))
 
 
 def dataset(sweep: Sweep, returns, terminated, seeds, greedy=None) -> xr.Dataset:
@@ -455,7 +455,7 @@ def open_sweep(out: Path) -> xr.Dataset:
 def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     """A folder may be resumed only by the same sweep; finished results need --force."""
     marker = out / "sweep.json"
-    problem = results.out_folder_problem(out)
+    problem = files.out_folder_problem(out)
     if problem:
         raise ConfigError(problem)
     if marker.exists():
@@ -479,4 +479,4 @@ def prepare_out(out: Path, sweep: Sweep, force: bool) -> None:
             (out / "index.json").unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     spec = {"sweep": sweep.name, "digest": sweep.digest(), "started": time.time()}
-    results.atomic_write(marker, lambda f: f.write_text(json.dumps(spec)))
+    files.atomic_write(marker, lambda f: f.write_text(json.dumps(spec)))
