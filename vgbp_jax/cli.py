@@ -12,9 +12,11 @@ Bad input exits with status 2 and one line on stderr, before anything is compile
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import functools
 import importlib
+import io
 import os
 import signal
 import sys
@@ -353,18 +355,23 @@ def cmd_run(args) -> int:
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
-    evaluation = experiment.evaluate(res.program, res.final_state, res.hp)
-    ds = results.dataset(
-        res.returns,
-        res.seeds,
-        attrs,
-        evaluation,
-        res.program.env,
-        float(cfg["env.dt"]),
-        res.greedy_returns,
-    )
-    results.write_dataset(out / "results.nc", ds)
-    files.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        # The learning curve needs only the summary: drawn (in memory, 0.3 s) while the devices
+        # evaluate the final policies and the main thread waits for them.
+        curve = pool.submit(_png, functools.partial(plots.learning_curve, summary))
+        evaluation = experiment.evaluate(res.program, res.final_state, res.hp)
+        ds = results.dataset(
+            res.returns,
+            res.seeds,
+            attrs,
+            evaluation,
+            res.program.env,
+            float(cfg["env.dt"]),
+            res.greedy_returns,
+        )
+        results.write_dataset(out / "results.nc", ds)
+        png = curve.result()
+    files.atomic_write(out / "learning_curve.png", lambda p: p.write_bytes(png))
     results.write_summary(out / "summary.json", summary)  # last: its presence marks a whole run
     conv = summary["convergence_trial"]
     lo, hi = summary["final_return_ci95"] if summary["seeds"] > 1 else (None, None)
@@ -380,6 +387,13 @@ def cmd_run(args) -> int:
         f"wrote {out}"
     )
     return 0
+
+
+def _png(draw) -> bytes:
+    """The PNG file that ``draw(file)`` writes, as bytes."""
+    buf = io.BytesIO()
+    draw(buf)
+    return buf.getvalue()
 
 
 WRITERS = ("vgbp_jax.results", "vgbp_jax.plots")  # what writes a run's files

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -16,8 +16,9 @@ import numpy as np
 REFERENCE_LINES = {"pendulum": {"optimum (about -749)": -749.0, "zero action": -4934.8}}
 
 
-def learning_curve(summary: dict[str, Any], path: Path | None = None) -> plt.Figure:
-    """Mean return against trial with the min/max band and the 95% confidence band of the mean."""
+def learning_curve(summary: dict[str, Any], path: Path | IO[bytes] | None = None) -> plt.Figure:
+    """Mean return against trial with the min/max band and the 95% confidence band of the mean,
+    saved as a PNG to ``path`` (a file name or a binary file) if given."""
     mean = np.asarray(summary["returns_mean"], float)
     trials = np.arange(1, len(mean) + 1)
     fig, ax = plt.subplots(figsize=(7, 4.2), layout="constrained")
@@ -167,9 +168,9 @@ def trajectory(ds, seed: int | None = None, path: Path | None = None) -> plt.Fig
     return _save(fig, path)
 
 
-def _save(fig: plt.Figure, path: Path | None) -> plt.Figure:
+def _save(fig: plt.Figure, path: Path | IO[bytes] | None) -> plt.Figure:
     if path is not None:
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, format="png" if not isinstance(path, str | Path) else None)
         plt.close(fig)
     return fig
 
