@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax.custom_batching import sequential_vmap
 from jaxtyping import Array, Float
@@ -89,17 +90,26 @@ def update(state: LSTDState, e, d, eb, solver: str) -> LSTDState:
     return LSTDState(c, b, c @ b)
 
 
-@sequential_vmap
 def woodbury_trial(c: Float[Array, "p p"], e: Float[Array, "T p"], d: Float[Array, "T p"]):
     """A^-1 after adding E^T D, in rank-WOODBURY_CHUNK steps.
 
-    Batched (over seeds or sweep points) it runs one run at a time, not as batched products:
-    the chunks pass over C = A^-1 (p^2 floats, 640 kB) three times each, and one run's C stays
-    in the core's cache from one pass to the next where a batch of them does not (measured: 15.1
-    against 19.7 ms a trial for 10 runs on one core, bitwise the same)."""
+    On a CPU, batched (over seeds or sweep points) it runs one run at a time, not as batched
+    products: the chunks pass over C = A^-1 (p^2 floats, 640 kB) three times each, and one run's C
+    stays in the core's cache from one pass to the next where a batch of them does not (measured:
+    13.2-15.1 against 17.1-19.7 ms a trial for 10 runs on one core, bitwise the same). An
+    accelerator keeps the batched products."""
+    if jax.default_backend() == "cpu":
+        return _woodbury_chunks_one_run_at_a_time(c, e, d)
+    return _woodbury_chunks(c, e, d)
+
+
+def _woodbury_chunks(c, e, d):
     for lo in range(0, e.shape[0], WOODBURY_CHUNK):
         c = woodbury(c, e[lo : lo + WOODBURY_CHUNK].T, d[lo : lo + WOODBURY_CHUNK].T)
     return c
+
+
+_woodbury_chunks_one_run_at_a_time = sequential_vmap(_woodbury_chunks)
 
 
 # Keep this small: besides the cost, LAPACK factorisations of about 50 x 50 and more, run by two
