@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -300,3 +301,18 @@ def test_a_sweep_keeps_the_greedy_test_of_the_points_that_ask_for_it(tmp_path):
     assert [c.stat().st_mtime_ns for c in chunks] == stamps  # reused, not computed again
     with xr.open_dataset(out / "results.nc") as ds:
         xr.testing.assert_identical(ds.load(), first)
+
+
+SWEEPS_DIR = Path(__file__).resolve().parent.parent / "sweeps"
+SHIPPED_SWEEPS = sorted(p for p in SWEEPS_DIR.glob("*.toml") if "[sweep]" in p.read_text())
+
+
+@pytest.mark.parametrize("path", SHIPPED_SWEEPS, ids=lambda p: p.stem)
+def test_every_shipped_sweep_file_is_valid(path):
+    """Each sweep in sweeps/ validates point by point (nothing is compiled) into several points."""
+    spec = sweeps.load(str(path))
+    assert len(spec.points) > 1
+
+
+def test_the_shipped_sweeps_are_found():
+    assert {"pendulum-lstd-grid", "section7-ablation"} <= {p.stem for p in SHIPPED_SWEEPS}
