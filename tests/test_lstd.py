@@ -201,19 +201,3 @@ def test_woodbury_float32_close_to_solve_after_20_trials(rng):
         assert np.abs(solve[k] - exact[k]).max() <= 1e-4 * scale, k
         assert np.abs(wood[k] - exact[k]).max() <= 1e-4 * scale, k
         assert np.abs(wood[k] - solve[k]).max() <= 1e-4 * scale, k
-
-
-def test_batched_woodbury_is_each_runs_own(rng):
-    """Under vmap the trial's Woodbury update runs one run at a time on a CPU: each run's A^-1 is
-    bitwise what the run alone gives, and the batched products agree to rounding."""
-    runs, p, t = 3, 400, 100
-    c = jnp.asarray(np.stack([np.eye(p) * (2.0 + k) for k in range(runs)]), jnp.float32)
-    e = jnp.asarray(rng.standard_normal((runs, t, p)) * 0.05, jnp.float32)
-    d = jnp.asarray(rng.standard_normal((runs, t, p)) * 0.05, jnp.float32)
-    batched = np.asarray(jax.jit(jax.vmap(lstd.woodbury_trial))(c, e, d))
-    assert "scan" in str(jax.make_jaxpr(jax.vmap(lstd.woodbury_trial))(c, e, d))  # a loop
-    alone = jax.jit(lstd.woodbury_trial)
-    for k in range(runs):
-        np.testing.assert_array_equal(batched[k], np.asarray(alone(c[k], e[k], d[k])))
-    products = np.asarray(jax.jit(jax.vmap(lstd._woodbury_chunks))(c, e, d))
-    np.testing.assert_allclose(batched, products, rtol=1e-4, atol=1e-4 * np.abs(products).max())

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
-from jax.custom_batching import sequential_vmap
 from jaxtyping import Array, Float
 
 SOLVERS = ("woodbury", "solve")
@@ -86,30 +84,10 @@ def update(state: LSTDState, e, d, eb, solver: str) -> LSTDState:
     # applied to the trial's rows in chunks: each chunk is an exact rank-c update, and a c x c
     # capacitance system costs c^3 where one of the whole trial would cost T^3 (XLA:CPU's
     # triangular solves dominated the update at T = 100; measured).
-    c = woodbury_trial(state.matrix, e, d)
-    return LSTDState(c, b, c @ b)
-
-
-def woodbury_trial(c: Float[Array, "p p"], e: Float[Array, "T p"], d: Float[Array, "T p"]):
-    """A^-1 after adding E^T D, in rank-WOODBURY_CHUNK steps.
-
-    On a CPU, batched (over seeds or sweep points) it runs one run at a time, not as batched
-    products: the chunks pass over C = A^-1 (p^2 floats, 640 kB) three times each, and one run's C
-    stays in the core's cache from one pass to the next where a batch of them does not (measured:
-    13.2-15.1 against 17.1-19.7 ms a trial for 10 runs on one core, bitwise the same). An
-    accelerator keeps the batched products."""
-    if jax.default_backend() == "cpu":
-        return _woodbury_chunks_one_run_at_a_time(c, e, d)
-    return _woodbury_chunks(c, e, d)
-
-
-def _woodbury_chunks(c, e, d):
+    c = state.matrix
     for lo in range(0, e.shape[0], WOODBURY_CHUNK):
         c = woodbury(c, e[lo : lo + WOODBURY_CHUNK].T, d[lo : lo + WOODBURY_CHUNK].T)
-    return c
-
-
-_woodbury_chunks_one_run_at_a_time = sequential_vmap(_woodbury_chunks)
+    return LSTDState(c, b, c @ b)
 
 
 # Keep this small: besides the cost, LAPACK factorisations of about 50 x 50 and more, run by two
