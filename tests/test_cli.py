@@ -67,6 +67,8 @@ BAD_ARGS = {
     "seeds-not-int": ["run", NAME, "--seeds", "abc"],
     "trials-zero": ["run", NAME, "--trials", "0"],
     "seed-negative": ["run", NAME, "--seed", "-1"],
+    "memory-budget-zero": ["run", NAME, "--memory-gb", "0"],
+    "memory-budget-not-a-number": ["run", NAME, "--memory-gb", "lots"],
     "unknown-option": ["run", NAME, "--bogus"],
     "missing-experiment": ["run"],
     "no-command": [],
@@ -262,10 +264,10 @@ def test_the_writers_heavy_imports_wait_for_the_run(tmp_path):
     script = f"""
 import sys
 from vgbp_jax import cli, experiment
-def run(*args, **kwargs):
+def run_batch(*args, **kwargs):
     print(sorted(m for m in ("xarray", "pandas", "scipy", "matplotlib") if m in sys.modules))
     raise SystemExit(0)
-experiment.run = run
+experiment.run_batch = run_batch
 cli.main(["run", "pendulum-vgbp-lstd", "--no-progress", "--out", {str(tmp_path / "out")!r}])
 """
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
@@ -276,15 +278,15 @@ cli.main(["run", "pendulum-vgbp-lstd", "--no-progress", "--out", {str(tmp_path /
 def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch):
     from vgbp_jax import experiment
 
-    real_run = experiment.run
+    real_run_batch = experiment.run_batch
 
-    def poisoned(cfg, **kwargs):
-        res = real_run(cfg, **kwargs)
+    def poisoned(*args, **kwargs):
+        res, compiled = real_run_batch(*args, **kwargs)
         res.returns = res.returns.copy()
         res.returns[1, 2] = np.nan  # seed 1, trial 3
-        return res
+        return res, compiled
 
-    monkeypatch.setattr(experiment, "run", poisoned)
+    monkeypatch.setattr(experiment, "run_batch", poisoned)
     out = tmp_path / "run"
     rc, _, err = run_main([*RUN_ARGS, "--out", str(out)])
     assert rc == 1
@@ -373,3 +375,25 @@ def test_greedy_test_is_saved_summarised_and_drawn(finished_run, tmp_path):
     assert (out / "learning_curve.png").stat().st_size != (
         plain / "learning_curve.png"
     ).stat().st_size
+
+
+def test_more_seeds_than_the_memory_budget_holds_run_in_chunks_with_the_same_numbers(tmp_path):
+    """A budget that holds two runs: five seeds go in three chunks (the last one padded), with
+    the progress bar, and every file holds bitwise what one batch of five gives."""
+    base = ["run", NAME, "--seeds", "5", "--trials", "2", *TINY, "--set", "micro_batch=2"]
+    base += ["--devices", "1"]
+    whole, chunked = tmp_path / "whole", tmp_path / "chunked"
+    rc, _, err = run_main([*base, "--no-progress", "--out", str(whole)])
+    assert rc == 0, err
+    rc, _, err = run_main([*base, "--memory-gb", "1e-6", "--out", str(chunked)])
+    assert rc == 0, err
+    with xr.open_dataset(whole / "results.nc") as a, xr.open_dataset(chunked / "results.nc") as b:
+        assert sorted(a.data_vars) == sorted(b.data_vars)
+        assert list(b["seed"].values) == [0, 1, 2, 3, 4]
+        for name in a.data_vars:
+            np.testing.assert_array_equal(a[name].values, b[name].values, err_msg=name)
+    one, many = (json.loads((d / "summary.json").read_text()) for d in (whole, chunked))
+    timing = {"compile_seconds", "run_seconds", "seed_steps_per_second", "config", "versions"}
+    assert {k: v for k, v in one.items() if k not in timing} == {
+        k: v for k, v in many.items() if k not in timing
+    }

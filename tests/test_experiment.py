@@ -253,3 +253,27 @@ def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
         monkeypatch.setattr(experiment, "PROGRESS_REPORTS", 2)  # chunks of half the trials
         chunked = experiment.run(cfg, on_trial=lambda done, total: None)
         np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)
+
+
+def test_a_plan_runs_the_seeds_in_chunks_that_fit_its_budget(batch):
+    """``plan``: every seed in one chunk when they fit; with a budget for one run, one chunk a
+    seed, bitwise the same returns as one batch, and the progress counts the trials of all
+    chunks."""
+    cfg = config.load("pendulum-vgbp-lstd", {**TINY, "micro_batch": 1})
+    assert experiment.plan(cfg).chunks == 1
+    reports = []
+    runs = experiment.plan(cfg, on_trial=lambda d, t: reports.append((d, t)), memory_gb=1e-9)
+    assert (runs.chunks, runs.size) == (3, 1)
+    parts = list(runs.results())
+    whole = experiment.join_runs(parts)
+    np.testing.assert_array_equal(whole.seeds, [0, 1, 2])
+    np.testing.assert_array_equal(whole.returns, experiment.run(cfg).returns)
+    assert whole.run_seconds == pytest.approx(sum(p.run_seconds for p in parts))
+    assert reports[-1] == (9, 9) and all(t == 9 for _, t in reports)
+    assert [d for d, _ in reports] == sorted(d for d, _ in reports)
+    evaluation = experiment.join_evaluations(
+        [experiment.evaluate(p.program, p.final_state, p.hp, pad_to=runs.size) for p in parts]
+    )
+    alone = experiment.evaluate(batch.program, batch.final_state, batch.hp)
+    assert evaluation.policy.shape == alone.policy.shape
+    assert evaluation.states.shape == alone.states.shape

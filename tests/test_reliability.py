@@ -1004,7 +1004,7 @@ def test_the_invalid_strategies_match_the_schema():
 def assert_refused(name: str, sets: list[str]) -> None:
     """``vgbp run NAME --set ...`` exits 2 with one line, before the run, writing nothing."""
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
-        mp.setattr(experiment, "run", _must_not_run)
+        mp.setattr(experiment, "plan", _must_not_run)
         out = Path(tmp) / "out"
         out.mkdir()
         argv = ["run", name, "--no-progress", "--out", str(out)]
@@ -1046,7 +1046,7 @@ def test_settings_beyond_float32s_ranges_are_refused(name, key, value):
 
 
 def test_set_devices_is_validated(tmp_path, monkeypatch):
-    monkeypatch.setattr(experiment, "run", _must_not_run)
+    monkeypatch.setattr(experiment, "plan", _must_not_run)
     rc, _, stderr = run_main(["run", NAME, "--set", "devices=-1", "--out", str(tmp_path / "o")])
     assert rc == 2
     assert_one_error_line(stderr)
@@ -1070,7 +1070,7 @@ def test_set_devices_is_honoured(args, devices, tmp_path, monkeypatch):
         seen.append(cfg["devices"])
         raise RunReached
 
-    monkeypatch.setattr(experiment, "run", capture)
+    monkeypatch.setattr(experiment, "plan", capture)
     with pytest.raises(RunReached):
         run_main(["run", NAME, "--no-progress", *args, "--out", str(tmp_path / "o")])
     assert seen == [devices]
@@ -1121,7 +1121,7 @@ def test_a_successful_run_leaves_no_temporary_files(first_run):
 def test_out_below_a_file_is_status_2_before_running(below, tmp_path, monkeypatch):
     """--out below an existing file: one line, status 2, before the run; the file is kept."""
     (tmp_path / "file").write_text("keep")
-    monkeypatch.setattr(experiment, "run", _must_not_run)
+    monkeypatch.setattr(experiment, "plan", _must_not_run)
     rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(tmp_path / below)])
     assert rc == 2
     assert_one_error_line(stderr)
@@ -1134,7 +1134,7 @@ def test_out_below_a_file_is_status_2_before_running(below, tmp_path, monkeypatc
 def test_out_in_an_unwritable_folder_is_status_2_before_running(tmp_path, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir(mode=0o500)
-    monkeypatch.setattr(experiment, "run", _must_not_run)
+    monkeypatch.setattr(experiment, "plan", _must_not_run)
     try:
         rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(locked / "o")])
     finally:

@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a setting by its dotted key, e.g. --set critic.lambda=0.5 (repeatable)",
     )
     add_devices_argument(run)
+    run.add_argument(
+        "--memory-gb",
+        type=_positive_float,
+        help="memory budget of one chunk of runs: more seeds than it holds run in chunks "
+        "(default 4)",
+    )
     run.add_argument("--x64", action="store_true", help="compute in float64")
     run.add_argument(
         "--no-cache",
@@ -313,20 +319,30 @@ def cmd_run(args) -> int:
         # It appears only if the run lasts more than a moment (delay), and is advanced after
         # each chunk of trials (experiment.progress_chunk: about 20 updates a run).
         nonlocal bar
-        bar = _progress_bar(trials, cfg["experiment"], delay=0.5)
+        bar = _progress_bar(trials * runs.chunks, cfg["experiment"], delay=0.5)
 
     def on_trial(done, total) -> None:
         bar.update(max(0, int(done) - bar.n))
 
+    # More seeds than the memory budget holds run in chunks of runs, one after another (the
+    # paper's 20 seeds are one chunk); every chunk but the last is evaluated at once and its
+    # agents dropped, so the host holds at most one chunk's agents.
+    runs = experiment.plan(
+        cfg,
+        on_trial=None if args.no_progress else on_trial,
+        memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
+    )
+    parts, evaluations = [], []
     try:
-        res = experiment.run(
-            cfg,
-            on_trial=None if args.no_progress else on_trial,
-            on_compiled=compiled,
-        )
+        for res in runs.results(on_compiled=compiled):
+            if len(parts) < runs.chunks - 1:
+                evaluations.append(_evaluate(res, runs.size))
+                res.final_state = None
+            parts.append(res)
     finally:
         if bar is not None:
             bar.close()
+    last, res = parts[-1], experiment.join_runs(parts)
     if writers.is_alive():
         writers.join()
     from vgbp_jax import files, plots, results
@@ -359,7 +375,7 @@ def cmd_run(args) -> int:
         # The learning curve needs only the summary: drawn (in memory, 0.3 s) while the devices
         # evaluate the final policies and the main thread waits for them.
         curve = pool.submit(_png, functools.partial(plots.learning_curve, summary))
-        evaluation = experiment.evaluate(res.program, res.final_state, res.hp)
+        evaluation = experiment.join_evaluations([*evaluations, _evaluate(last, runs.size)])
         ds = results.dataset(
             res.returns,
             res.seeds,
@@ -387,6 +403,13 @@ def cmd_run(args) -> int:
         f"wrote {out}"
     )
     return 0
+
+
+def _evaluate(res, size: int):
+    """The greedy policies of one chunk of runs, padded to the chunk size (one program)."""
+    from vgbp_jax import experiment
+
+    return experiment.evaluate(res.program, res.final_state, res.hp, pad_to=size)
 
 
 def _png(draw) -> bytes:

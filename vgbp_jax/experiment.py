@@ -292,8 +292,9 @@ class Evaluation(NamedTuple):
 POLICY_GRID = 61  # points per axis of a policy map
 
 
-def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
-    """Greedy policy map and greedy trajectories of every run's agent ``state``."""
+def evaluate(prog: Program, state: Any, hp: Any, pad_to: int | None = None) -> Evaluation:
+    """Greedy policy map and greedy trajectories of every run's agent ``state``. ``pad_to``: as
+    for ``run_batch`` (the chunks of a ``RunPlan`` share one evaluation program)."""
     env, agent, steps = prog.env, prog.agent, prog.steps
     starts = getattr(env, "start_states", 1)
 
@@ -324,7 +325,7 @@ def evaluate(prog: Program, state: Any, hp: Any) -> Evaluation:
     # are 3,721 k-NN queries a run), so a seed's evaluation does not depend on what runs beside it
     # or on the device count; padding runs are dropped again.
     n = len(jax.tree.leaves(hp)[0])
-    parts = _shares(prog, (state, hp), n)
+    parts = _shares(prog, (state, hp), n, pad_to)
     # No host callback inside, so it is kept in the store.
     recipe = program_recipe("evaluate", prog.static)
     outs = _execute(_compile_each(jax.jit(fn), parts, recipe), parts)
@@ -366,6 +367,25 @@ def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
     # Real copies, not zero-stride broadcast views: the program ran 25% slower on device arrays
     # made from views (measured).
     return jax.tree.map(lambda x: np.tile(x, (n_runs,) + (1,) * np.ndim(x)), hp)
+
+
+DEFAULT_MEMORY_GB = 4.0  # what one call of a program may hold: a chunk of runs (run, sweep)
+# A run's peak memory in the compiled program, as a multiple of its carried state: the state is
+# held as the scan's carry and its update, and the per-trial trajectory, features and Woodbury
+# temporaries come on top (measured on the LSTD pendulum run: about 3x; 4x leaves a margin).
+MEMORY_FACTOR = 4.0
+
+
+def chunk_runs(prog: Program, cfg: dict[str, Any], memory_gb: float) -> int:
+    """How many runs one call of ``prog`` may hold within the memory budget (at least one)."""
+    hp = batch_hp(cfg, 1)
+    state = jax.eval_shape(
+        lambda key, hp: prog.agent.init(key, hp),
+        jax.random.PRNGKey(0),
+        jax.tree.map(lambda x: x[0], hp),
+    )
+    per_run = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
+    return max(1, int(memory_gb * 2**30 / (MEMORY_FACTOR * max(per_run, 1))))
 
 
 @dataclasses.dataclass
@@ -551,7 +571,8 @@ def run(
     on_trial: Callable[[int, int], None] | None = None,
     on_compiled: Callable[[], None] | None = None,
 ) -> RunResult:
-    """Run every seed of a validated configuration as one batch.
+    """Run every seed of a validated configuration as one batch (``plan`` runs them in chunks
+    that fit a memory budget, as ``vgbp run`` does).
 
     ``on_trial(done, trials)`` is called on the host as the trials of every run progress (the run
     then goes in chunks of trials, see ``run_batch``), ``on_compiled()`` once compilation is done
@@ -562,6 +583,106 @@ def run(
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
     prog = build(static, on_trial, resolve_devices(cfg))
     return run_batch(prog, seeds, batch_hp(cfg, len(seeds)), on_compiled)[0]
+
+
+@dataclasses.dataclass
+class RunPlan:
+    """The seeds of one configuration in chunks of runs that fit a memory budget (``plan``).
+
+    Iterating over ``results()`` runs the chunks one after another, each a ``RunResult``, in seed
+    order; the chunks share one compiled program (the last one is padded to ``size`` runs), and a
+    seed's numbers do not depend on its chunk. The progress callback of ``plan`` counts the trials
+    of all chunks: (trials done, trials x chunks)."""
+
+    prog: Program
+    seeds: np.ndarray
+    hp: dict
+    size: int  # runs per chunk
+    _progress: dict = dataclasses.field(default_factory=lambda: {"chunk": 0})
+
+    @property
+    def chunks(self) -> int:
+        return -(-len(self.seeds) // self.size)
+
+    def results(self, on_compiled: Callable[[], None] | None = None):
+        compiled = None
+        for c in range(self.chunks):
+            self._progress["chunk"] = c
+            rows = slice(c * self.size, (c + 1) * self.size)
+            res, compiled = run_batch(
+                self.prog,
+                self.seeds[rows],
+                _take(self.hp, rows),
+                on_compiled if compiled is None else None,
+                compiled,
+                pad_to=self.size,
+            )
+            yield res
+
+
+def plan(
+    cfg: dict[str, Any],
+    on_trial: Callable[[int, int], None] | None = None,
+    memory_gb: float = DEFAULT_MEMORY_GB,
+) -> RunPlan:
+    """``run`` for any number of seeds: the runs in chunks of at most what ``memory_gb`` holds
+    (``chunk_runs``; every seed in one chunk whenever they fit, as the paper's 20 do)."""
+    static = config.static_settings(cfg)
+    seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
+    progress = {"chunk": 0, "chunks": 1}
+
+    def report(done: int, total: int) -> None:
+        on_trial(progress["chunk"] * total + done, progress["chunks"] * total)
+
+    devices = resolve_devices(cfg)
+    prog = build(static, report if on_trial is not None else None, devices)
+    # A chunk is whole micro-batches on every device, at least one each; so no more seeds than
+    # one such unit (the paper's 20 on two cores) need no estimate, which traces the agent (0.14 s).
+    unit = devices * max(static.get("micro_batch", 0), 1)
+    size = len(seeds)
+    if size > unit:
+        most = max(unit, chunk_runs(prog, cfg, memory_gb) // unit * unit)
+        chunks = -(-size // most)  # as few chunks as fit, of equal sizes: little padding
+        size = min(size, -(-size // chunks // unit) * unit) if chunks > 1 else size
+    size += (-size) % devices  # equal shares for the devices
+    result = RunPlan(prog, seeds, batch_hp(cfg, len(seeds)), size, progress)
+    progress["chunks"] = result.chunks
+    return result
+
+
+def join_runs(parts: list[RunResult]) -> RunResult:
+    """The chunks of a ``RunPlan`` as one result: returns and settings concatenated in seed
+    order, the run seconds added up, the compilation that of the first chunk; the final agent
+    states are those of the last chunk only (the others were evaluated and dropped)."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = lambda *xs: np.concatenate(xs)  # noqa: E731
+    greedy = None if parts[0].greedy_returns is None else cat(*(p.greedy_returns for p in parts))
+    return RunResult(
+        cat(*(p.returns for p in parts)),
+        cat(*(p.terminated for p in parts)),
+        cat(*(p.seeds for p in parts)),
+        parts[-1].final_state,
+        jax.tree.map(cat, *(p.hp for p in parts)),
+        parts[0].compile_seconds,
+        sum(p.run_seconds for p in parts),
+        parts[0].program,
+        greedy,
+    )
+
+
+def join_evaluations(parts: list[Evaluation]) -> Evaluation:
+    """The evaluations of consecutive chunks of runs as one, in run order."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = lambda xs: None if xs[0] is None else np.concatenate(xs)  # noqa: E731
+    return Evaluation(
+        cat([e.policy for e in parts]),
+        parts[0].grid,
+        cat([e.states for e in parts]),
+        cat([e.actions for e in parts]),
+        cat([e.rewards for e in parts]),
+    )
 
 
 def run_batch(

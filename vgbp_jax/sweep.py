@@ -48,11 +48,7 @@ from vgbp_jax import config, experiment, files, results
 from vgbp_jax.config import ConfigError
 
 SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
-DEFAULT_MEMORY_GB = 4.0
-# A run's peak memory in the compiled program, as a multiple of its carried state: the state is
-# held as the scan's carry and its update, and the per-trial trajectory, features and Woodbury
-# temporaries come on top (measured on the LSTD pendulum run: about 3x; 4x leaves a margin).
-MEMORY_FACTOR = 4.0
+DEFAULT_MEMORY_GB = experiment.DEFAULT_MEMORY_GB
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,18 +156,6 @@ def programs(sweep: Sweep) -> list[list[Point]]:
     return list(groups.values())
 
 
-def chunk_runs(prog: experiment.Program, cfg: dict[str, Any], memory_gb: float) -> int:
-    """How many runs one call of ``prog`` may hold within the memory budget."""
-    hp = experiment.batch_hp(cfg, 1)
-    state = jax.eval_shape(
-        lambda key, hp: prog.agent.init(key, hp),
-        jax.random.PRNGKey(0),
-        jax.tree.map(lambda x: x[0], hp),
-    )
-    per_run = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
-    return max(1, int(memory_gb * 2**30 / (MEMORY_FACTOR * max(per_run, 1))))
-
-
 @dataclasses.dataclass
 class SweepResult:
     returns: np.ndarray  # (points, seeds, trials)
@@ -228,7 +212,7 @@ def run(
         static = config.static_settings(pts[0].cfg)
         devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
         prog = experiment.build(static, on_trial, devices)
-        size = min(len(pts) * n_seeds, chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
+        size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
         size += (-size) % devices
         starts = list(range(0, len(pts) * n_seeds, size))
         layout.append((g, pts, prog, size, starts))
