@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+from pathlib import Path
+
 import matplotlib.image
 import numpy as np
 import pytest
@@ -102,3 +106,29 @@ def test_plot_of_a_folder_without_results_exits_2(tmp_path):
     rc, _, err = run_main(["plot", str(tmp_path)])
     assert rc == 2
     assert "holds no run results" in err
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+def test_a_figure_that_cannot_be_written_is_one_line_and_status_1(runs):
+    """/proc takes no new files, even from root: the write fails late, after the checks; one
+    line naming the file meant (not its temporary name), no traceback."""
+    _, dirs = runs
+    rc, stdout, err = run_main(["plot", str(dirs["lstd"]), "--out", "/proc/figure.png"])
+    assert rc == 1
+    assert err.count("\n") == 1 and err.startswith("vgbp: error:"), err
+    assert "/proc/figure.png" in err and ".tmp-" not in err
+    assert stdout == ""
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into any folder")
+def test_plot_into_a_read_only_run_folder_exits_2_before_drawing(runs, tmp_path):
+    _, dirs = runs
+    locked = tmp_path / "locked"
+    shutil.copytree(dirs["lstd"], locked)
+    locked.chmod(0o500)
+    try:
+        rc, _, err = run_main(["plot", str(locked), "--out", str(tmp_path / "c.png")])
+    finally:
+        locked.chmod(0o700)
+    assert rc == 2 and "not writable" in err
+    assert not (tmp_path / "c.png").exists()

@@ -150,6 +150,9 @@ def cmd_plot(args) -> int:
         raise UsageError(f"--out {args.out}: expected a .png, .pdf or .svg file")
     if not args.out.parent.is_dir():
         raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
+    for folder in (args.out.parent, *args.dirs):  # the maps and trajectories go into each DIR
+        if not os.access(folder, os.W_OK):
+            raise UsageError(f"{folder} is not writable (vgbp plot writes its figures there)")
 
     from vgbp_jax import files, plots, results
 
@@ -515,6 +518,12 @@ def _main(argv: list[str] | None) -> int:
         return commands[args.command](args)
     except (UsageError, config.ConfigError) as exc:
         return _usage_error(exc)
+    except OSError as exc:  # a file that cannot be written or read: disk full, no permission, ...
+        # Every file goes to a temporary name first (files.atomic_write), so none is left
+        # half-written; one line, not a traceback.
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"{PROG}: error: {exc.strerror or exc}{where}; nothing half-written", file=sys.stderr)
+        return 1
 
 
 def _use_agg() -> None:

@@ -30,7 +30,10 @@ def atomic_write(path: Path, write) -> None:
     """Write through ``write(tmp_path)`` to a temporary file beside ``path``, then rename it into
     place, so an interrupted write never leaves a half-written file under the final name."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
+    except OSError as exc:
+        raise _named(exc, path) from exc
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -38,6 +41,16 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(Path(tmp))
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise _named(exc, path) from exc
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _named(exc: OSError, path: Path) -> OSError:
+    """``exc`` about the file meant, ``path``, rather than its temporary name."""
+    if exc.errno is None:  # a library's own OSError, with a message only
+        return exc
+    return type(exc)(exc.errno, exc.strerror, str(path))
