@@ -114,6 +114,8 @@ BAD = {
     "json-dir-missing": ["--json", "/no/such/dir/b.json"],
     "json-is-dir": ["--json", "."],
     "plot-dir-missing": ["--plot", "/no/such/dir/p.png"],
+    "plot-format": ["--plot", "scaling.txt"],
+    "plot-format-from-json": ["--json", "b.json", "--plot", "scaling.jpg"],
     "unknown-experiment": ["--experiments", "no-such-experiment"],
 }
 

@@ -50,6 +50,7 @@ def assert_one_error_line(err: str):
 
 BAD_ARGS = {
     "unknown-experiment": ["run", "no-such-experiment"],
+    "sweep-file-as-experiment": ["run", "pendulum-lstd-grid"],
     "experiment-typo": ["run", "pendulum-vgbp-lstdd"],
     "missing-toml-path": ["run", "does/not/exist.toml"],
     "unknown-key": ["run", NAME, "--set", "critic.lamda=0.5"],

@@ -203,6 +203,11 @@ def _check_writable(option: str, path: Path | None) -> None:
         raise cli.UsageError(f"{option} {path} is a directory")
     if not path.parent.is_dir():
         raise cli.UsageError(f"{option} {path}: directory {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise cli.UsageError(f"{option} {path}: directory {path.parent} is not writable")
+    if option == "--plot" and path.suffix.lower() not in (".png", ".pdf", ".svg"):
+        # matplotlib would refuse it only after the whole benchmark
+        raise cli.UsageError(f"{option} {path}: expected a .png, .pdf or .svg file")
 
 
 def _progress(enabled: bool) -> Callable[[str], None]:

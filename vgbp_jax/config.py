@@ -487,6 +487,8 @@ def load(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
         table = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    if "sweep" in table:
+        raise ConfigError(f"{name}: a sweep file, not an experiment; run it with vgbp sweep")
     flat = flatten(table)
     flat.setdefault("experiment", path.stem)
     flat.update(overrides or {})
