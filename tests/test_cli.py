@@ -51,6 +51,9 @@ def assert_one_error_line(err: str):
 BAD_ARGS = {
     "unknown-experiment": ["run", "no-such-experiment"],
     "sweep-file-as-experiment": ["run", "pendulum-lstd-grid"],
+    "experiment-name-a-path": ["run", NAME, "--set", "experiment=../../elsewhere"],
+    "actions-twice": ["run", "pendulum-sarsa", "--set", "actions=[-3, 3, 3]"],
+    "action-set-twice": ["run", NAME, "--set", "action.set=[0, 0]"],
     "experiment-typo": ["run", "pendulum-vgbp-lstdd"],
     "missing-toml-path": ["run", "does/not/exist.toml"],
     "unknown-key": ["run", NAME, "--set", "critic.lamda=0.5"],

@@ -413,6 +413,10 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
 def _check_consistency(cfg: dict[str, Any]) -> None:
     env = ENVS[cfg["env.name"]]
     d, a = env.state_dim, env.action_dim
+    name = cfg["experiment"]
+    if not name or name in (".", "..") or any(c in name for c in "/\\"):
+        # it names the default output folder, runs/NAME: a path there could write anywhere
+        raise ConfigError(f"experiment: {name!r} must be a plain name, not a path")
     lengths = {
         "critic.rbf.counts": d,
         "critic.rbf.low": d,
@@ -432,6 +436,8 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
             raise ConfigError(f"actions: a discrete set needs a 1-D action; {env.name} has {a}")
         if len(cfg["actions"]) < 2:
             raise ConfigError("actions: expected at least two actions")
+        if len(set(cfg["actions"])) < len(cfg["actions"]):
+            raise ConfigError(f"actions: {cfg['actions']} lists an action twice")
         for i, u in enumerate(cfg["actions"]):
             if abs(u) > cfg["env.a_max"]:
                 raise ConfigError(f"actions[{i}]: {u} lies outside [-env.a_max, env.a_max]")
@@ -455,6 +461,8 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
             raise ConfigError(f"action.set: a discrete set needs a 1-D action; {env.name} has {a}")
         if any(abs(u) > cfg["env.a_max"] for u in cfg["action.set"]):
             raise ConfigError("action.set: every action must lie in [-env.a_max, env.a_max]")
+        if len(set(cfg["action.set"])) < len(cfg["action.set"]):
+            raise ConfigError(f"action.set: {cfg['action.set']} lists an action twice")
     if cfg.get("action.selection") == "grid" and a > 1 and cfg["action.grid_points"] ** a > 10_000:
         raise ConfigError("action.grid_points: the grid over every action dimension exceeds 10000")
     if cfg["devices"] > 1 and cfg.get("critic.solver") == "solve":
