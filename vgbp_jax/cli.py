@@ -322,7 +322,10 @@ def cmd_run(args) -> int:
         # It appears only if the run lasts more than a moment (delay), and is advanced after
         # each chunk of trials (experiment.progress_chunk: about 20 updates a run).
         nonlocal bar
-        bar = _progress_bar(trials * runs.chunks, cfg["experiment"], delay=0.5)
+        desc = cfg["experiment"]
+        if runs.chunks > 1:  # the bar then counts the trials of every chunk
+            desc += f" ({runs.chunks} chunks of {runs.size} runs)"
+        bar = _progress_bar(trials * runs.chunks, desc, delay=0.5)
 
     def on_trial(done, total) -> None:
         bar.update(max(0, int(done) - bar.n))
