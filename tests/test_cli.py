@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -401,3 +402,17 @@ def test_more_seeds_than_the_memory_budget_holds_run_in_chunks_with_the_same_num
     assert {k: v for k, v in one.items() if k not in timing} == {
         k: v for k, v in many.items() if k not in timing
     }
+
+
+def test_a_forced_rerun_that_fails_to_write_leaves_no_stale_summary(finished_run, tmp_path):
+    """summary.json marks a whole run: a --force rerun removes the old one before it writes, so
+    a write that fails (here learning_curve.png is a folder) cannot leave it beside new files."""
+    out = tmp_path / "rerun"
+    shutil.copytree(finished_run[0], out)
+    (out / "learning_curve.png").unlink()
+    (out / "learning_curve.png").mkdir()
+    rc, _, err = run_main([*RUN_ARGS, "--seed", "40", "--out", str(out), "--force"])
+    assert rc == 1
+    assert_one_error_line(err)
+    assert "learning_curve.png" in err
+    assert not (out / "summary.json").exists()

@@ -255,7 +255,7 @@ def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
         np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)
 
 
-def test_a_plan_runs_the_seeds_in_chunks_that_fit_its_budget(batch):
+def test_a_plan_runs_the_seeds_in_chunks_that_fit_its_budget(monkeypatch):
     """``plan``: every seed in one chunk when they fit; with a budget for one run, one chunk a
     seed, bitwise the same returns as one batch, and the progress counts the trials of all
     chunks."""
@@ -271,9 +271,21 @@ def test_a_plan_runs_the_seeds_in_chunks_that_fit_its_budget(batch):
     assert whole.run_seconds == pytest.approx(sum(p.run_seconds for p in parts))
     assert reports[-1] == (9, 9) and all(t == 9 for _, t in reports)
     assert [d for d, _ in reports] == sorted(d for d, _ in reports)
-    evaluation = experiment.join_evaluations(
-        [experiment.evaluate(p.program, p.final_state, p.hp, pad_to=runs.size) for p in parts]
-    )
-    alone = experiment.evaluate(batch.program, batch.final_state, batch.hp)
-    assert evaluation.policy.shape == alone.policy.shape
-    assert evaluation.states.shape == alone.states.shape
+    compilations = []
+    real_compile_each = experiment._compile_each
+
+    def counted(*args, **kwargs):
+        compilations.append(1)
+        return real_compile_each(*args, **kwargs)
+
+    monkeypatch.setattr(experiment, "_compile_each", counted)
+    evaluation = experiment.join_evaluations([runs.evaluate(p) for p in parts])
+    assert len(compilations) == 1  # the chunks share one evaluation program
+    monkeypatch.undo()
+    single = experiment.run(cfg)
+    alone = experiment.evaluate(single.program, single.final_state, single.hp)
+    for name in ("policy", "states", "actions", "rewards"):
+        np.testing.assert_array_equal(getattr(evaluation, name), getattr(alone, name), name)
+    # the joined states are every seed's, so the joined result evaluates like the single one
+    again = experiment.evaluate(whole.program, whole.final_state, whole.hp)
+    np.testing.assert_array_equal(again.policy, alone.policy)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -108,16 +107,19 @@ def test_plot_of_a_folder_without_results_exits_2(tmp_path):
     assert "holds no run results" in err
 
 
-@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
-def test_a_figure_that_cannot_be_written_is_one_line_and_status_1(runs):
-    """/proc takes no new files, even from root: the write fails late, after the checks; one
-    line naming the file meant (not its temporary name), no traceback."""
+def test_a_figure_that_cannot_be_written_is_one_line_and_status_1(runs, tmp_path):
+    """--out names an existing folder (with a figure's suffix): every check passes, and the
+    write fails only at the end; one line naming the file meant (not its temporary name), no
+    traceback, and nothing left beside it."""
     _, dirs = runs
-    rc, stdout, err = run_main(["plot", str(dirs["lstd"]), "--out", "/proc/figure.png"])
+    blocked = tmp_path / "figure.png"
+    blocked.mkdir()
+    rc, stdout, err = run_main(["plot", str(dirs["lstd"]), "--out", str(blocked)])
     assert rc == 1
     assert err.count("\n") == 1 and err.startswith("vgbp: error:"), err
-    assert "/proc/figure.png" in err and ".tmp-" not in err
+    assert str(blocked) in err and ".tmp-" not in err
     assert stdout == ""
+    assert [p.name for p in tmp_path.iterdir()] == ["figure.png"]
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root may write into any folder")

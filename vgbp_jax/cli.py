@@ -342,7 +342,7 @@ def cmd_run(args) -> int:
     try:
         for res in runs.results(on_compiled=compiled):
             if len(parts) < runs.chunks - 1:
-                evaluations.append(_evaluate(res, runs.size))
+                evaluations.append(runs.evaluate(res))
                 res.final_state = None
             parts.append(res)
     finally:
@@ -377,11 +377,14 @@ def cmd_run(args) -> int:
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
+    # An earlier run's summary (--force) goes first: written last, it marks a whole run, and
+    # must not stand beside this run's files should writing them fail.
+    (out / "summary.json").unlink(missing_ok=True)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         # The learning curve needs only the summary: drawn (in memory, 0.3 s) while the devices
         # evaluate the final policies and the main thread waits for them.
         curve = pool.submit(_png, functools.partial(plots.learning_curve, summary))
-        evaluation = experiment.join_evaluations([*evaluations, _evaluate(last, runs.size)])
+        evaluation = experiment.join_evaluations([*evaluations, runs.evaluate(last)])
         ds = results.dataset(
             res.returns,
             res.seeds,
@@ -409,13 +412,6 @@ def cmd_run(args) -> int:
         f"wrote {out}"
     )
     return 0
-
-
-def _evaluate(res, size: int):
-    """The greedy policies of one chunk of runs, padded to the chunk size (one program)."""
-    from vgbp_jax import experiment
-
-    return experiment.evaluate(res.program, res.final_state, res.hp, pad_to=size)
 
 
 def _png(draw) -> bytes:

@@ -292,9 +292,12 @@ class Evaluation(NamedTuple):
 POLICY_GRID = 61  # points per axis of a policy map
 
 
-def evaluate(prog: Program, state: Any, hp: Any, pad_to: int | None = None) -> Evaluation:
+def evaluate(
+    prog: Program, state: Any, hp: Any, pad_to: int | None = None, cache: dict | None = None
+) -> Evaluation:
     """Greedy policy map and greedy trajectories of every run's agent ``state``. ``pad_to``: as
-    for ``run_batch`` (the chunks of a ``RunPlan`` share one evaluation program)."""
+    for ``run_batch``; ``cache``: a dict that keeps the compiled evaluation for later calls with
+    the same shapes (the chunks of a ``RunPlan``: one compilation even without the store)."""
     env, agent, steps = prog.env, prog.agent, prog.steps
     starts = getattr(env, "start_states", 1)
 
@@ -328,7 +331,14 @@ def evaluate(prog: Program, state: Any, hp: Any, pad_to: int | None = None) -> E
     parts = _shares(prog, (state, hp), n, pad_to)
     # No host callback inside, so it is kept in the store.
     recipe = program_recipe("evaluate", prog.static)
-    outs = _execute(_compile_each(jax.jit(fn), parts, recipe), parts)
+    shapes = str(jax.tree.map(lambda x: (x.shape, x.dtype), parts))
+    if cache is None or cache.get("shapes") != shapes:
+        executables_ = _compile_each(jax.jit(fn), parts, recipe)
+        if cache is not None:
+            cache.update(shapes=shapes, executables=executables_)
+    else:
+        executables_ = cache["executables"]
+    outs = _execute(executables_, parts)
     pol, s, a, r = (None if o is None else o[:n] for o in _gather(outs))
     return Evaluation(pol, grid, s, a, r)
 
@@ -591,14 +601,20 @@ class RunPlan:
 
     Iterating over ``results()`` runs the chunks one after another, each a ``RunResult``, in seed
     order; the chunks share one compiled program (the last one is padded to ``size`` runs), and a
-    seed's numbers do not depend on its chunk. The progress callback of ``plan`` counts the trials
-    of all chunks: (trials done, trials x chunks)."""
+    seed's numbers do not depend on its chunk (with micro-batches; ``micro_batch = 0`` computes
+    every chunk as one batch, whose rounding depends on its size, see ``build``). The progress
+    callback of ``plan`` counts the trials of all chunks: (trials done, trials x chunks)."""
 
     prog: Program
     seeds: np.ndarray
     hp: dict
     size: int  # runs per chunk
     _progress: dict = dataclasses.field(default_factory=lambda: {"chunk": 0})
+    _evaluation: dict = dataclasses.field(default_factory=dict)  # its compiled program
+
+    def evaluate(self, res: RunResult) -> Evaluation:
+        """``evaluate`` of one chunk's result, padded to the chunk size: one program for all."""
+        return evaluate(res.program, res.final_state, res.hp, self.size, self._evaluation)
 
     @property
     def chunks(self) -> int:
@@ -651,18 +667,19 @@ def plan(
 
 
 def join_runs(parts: list[RunResult]) -> RunResult:
-    """The chunks of a ``RunPlan`` as one result: returns and settings concatenated in seed
-    order, the run seconds added up, the compilation that of the first chunk; the final agent
-    states are those of the last chunk only (the others were evaluated and dropped)."""
+    """The chunks of a ``RunPlan`` as one result: returns, settings and final agent states
+    concatenated in seed order (the states None if a chunk's were dropped), the run seconds
+    added up, the compilation that of the first chunk."""
     if len(parts) == 1:
         return parts[0]
     cat = lambda *xs: np.concatenate(xs)  # noqa: E731
     greedy = None if parts[0].greedy_returns is None else cat(*(p.greedy_returns for p in parts))
+    kept = all(p.final_state is not None for p in parts)
     return RunResult(
         cat(*(p.returns for p in parts)),
         cat(*(p.terminated for p in parts)),
         cat(*(p.seeds for p in parts)),
-        parts[-1].final_state,
+        jax.tree.map(cat, *(p.final_state for p in parts)) if kept else None,
         jax.tree.map(cat, *(p.hp for p in parts)),
         parts[0].compile_seconds,
         sum(p.run_seconds for p in parts),

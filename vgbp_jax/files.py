@@ -35,10 +35,10 @@ def atomic_write(path: Path, write) -> None:
     except OSError as exc:
         raise _named(exc, path) from exc
     os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are ordinary files
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are ordinary files
         write(Path(tmp))
         os.replace(tmp, path)
     except OSError as exc:
