@@ -609,7 +609,7 @@ class RunPlan:
     seeds: np.ndarray
     hp: dict
     size: int  # runs per chunk
-    _progress: dict = dataclasses.field(default_factory=lambda: {"chunk": 0})
+    chunk: int = 0  # the chunk being run (for the progress callback)
     _evaluation: dict = dataclasses.field(default_factory=dict)  # its compiled program
 
     def evaluate(self, res: RunResult) -> Evaluation:
@@ -623,7 +623,7 @@ class RunPlan:
     def results(self, on_compiled: Callable[[], None] | None = None):
         compiled = None
         for c in range(self.chunks):
-            self._progress["chunk"] = c
+            self.chunk = c
             rows = slice(c * self.size, (c + 1) * self.size)
             res, compiled = run_batch(
                 self.prog,
@@ -645,10 +645,10 @@ def plan(
     (``chunk_runs``; every seed in one chunk whenever they fit, as the paper's 20 do)."""
     static = config.static_settings(cfg)
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
-    progress = {"chunk": 0, "chunks": 1}
+    runs = None  # the plan, made below; the program's callback sees its chunks
 
     def report(done: int, total: int) -> None:
-        on_trial(progress["chunk"] * total + done, progress["chunks"] * total)
+        on_trial(runs.chunk * total + done, runs.chunks * total)
 
     devices = resolve_devices(cfg)
     prog = build(static, report if on_trial is not None else None, devices)
@@ -659,11 +659,10 @@ def plan(
     if size > unit:
         most = max(unit, chunk_runs(prog, cfg, memory_gb) // unit * unit)
         chunks = -(-size // most)  # as few chunks as fit, of equal sizes: little padding
-        size = min(size, -(-size // chunks // unit) * unit) if chunks > 1 else size
+        size = min(size, -(-size // chunks // unit) * unit)
     size += (-size) % devices  # equal shares for the devices
-    result = RunPlan(prog, seeds, batch_hp(cfg, len(seeds)), size, progress)
-    progress["chunks"] = result.chunks
-    return result
+    runs = RunPlan(prog, seeds, batch_hp(cfg, len(seeds)), size)
+    return runs
 
 
 def join_runs(parts: list[RunResult]) -> RunResult:

@@ -48,7 +48,6 @@ from vgbp_jax import config, experiment, files, results
 from vgbp_jax.config import ConfigError
 
 SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
-DEFAULT_MEMORY_GB = experiment.DEFAULT_MEMORY_GB
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +139,7 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
         points.append(Point(i, overrides, {**cfg, "experiment": f"{path.stem}/{i:04d}"}))
     if len({(p.cfg["seeds"], p.cfg["trials"], p.cfg["seed"]) for p in points}) > 1:
         raise ConfigError("sweep: every point must have the same seeds and trials")
-    budget = float(memory_gb or spec.get("memory_gb", DEFAULT_MEMORY_GB))
+    budget = float(memory_gb or spec.get("memory_gb", experiment.DEFAULT_MEMORY_GB))
     if not budget > 0:
         raise ConfigError(f"sweep.memory_gb: must be positive, got {budget}")
     return Sweep(
