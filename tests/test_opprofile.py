@@ -39,12 +39,12 @@ def test_profile_counts_each_instruction_and_separates_step_from_trial():
     assert all(known[n]["loops"] == [TRIALS, STEPS] for n in topk)
     rows = opprofile.by_category(compiled, seconds, TRIALS, STEPS)
     where = {(r["phase"], r["kind"]) for r in rows}
-    assert ("step", "k-NN selection (top_k)") in where
+    assert ("step", "k-NN selection") in where
     assert ("trial", "matrix products") in where
     assert ("trial", "LAPACK (factorisations, solves)") in where
     # the inverse and its pivot loop run once per trial: nothing of them counts as a step
     step_kinds = {k for p, k in where if p == "step"}
-    assert step_kinds <= {"k-NN selection (top_k)", "elementwise and reductions"}
+    assert step_kinds <= {"k-NN selection", "elementwise and reductions"}
     table = opprofile.format_table(rows, TRIALS, "ms")
     assert len(table.splitlines()) == 2 + len(rows)
 
@@ -70,7 +70,9 @@ def test_instructions_reads_opcode_target_op_name_and_loops():
         "computation": "body.1",
         "loops": [7],
     }
-    assert opprofile.kind(got) == "k-NN selection (top_k)"
+    assert opprofile.kind(got) == "k-NN selection"
+    ffi = dict(got, target="vgbp_smallest_k_f32", op_name="jit(program)/while/body/ffi_call")
+    assert opprofile.kind(ffi) == "k-NN selection"
     assert opprofile.kind(dict(got, target="", op_name="jit(f)/lu/while/body/scatter")).startswith(
         "LAPACK"
     )

@@ -475,6 +475,8 @@ def machine_info(cache: str | None, load_start: list[float] | None) -> dict[str,
     import jax
     import jaxlib
 
+    from vgbp_jax import native
+
     devices = jax.devices()
     return {
         "platform": platform.platform(),
@@ -487,6 +489,8 @@ def machine_info(cache: str | None, load_start: list[float] | None) -> dict[str,
         "device_count": len(devices),
         "devices": [str(d) for d in devices],
         "compilation_cache": cache,
+        # the compiled k-NN kernel (vgbp_jax.native), or lax.top_k where it could not be built
+        "knn_selection": "native" if native.available() else "lax.top_k",
         "load_average_start": load_start,
         "load_average_end": _load_average(),
     }
@@ -502,7 +506,8 @@ def format_report(report: dict[str, Any]) -> str:
         f"machine: {m['platform']}, {m['cpu_count']} CPUs, jax {m['jax']}, "
         f"{m['device_count']} {m['backend']} device(s); load average {m['load_average_start']}"
         f" -> {m['load_average_end']}",
-        f"compilation cache: {m['compilation_cache'] or 'off'}",
+        f"compilation cache: {m['compilation_cache'] or 'off'}; "
+        f"k-NN selection: {m.get('knn_selection', '?')}",
         "",
         f"{'experiment':<22} {'seeds':>5} {'trials':>6} {'dev':>3} {'compile s':>9} {'cached':>6} "
         f"{'run s':>7} {'seed-steps/s':>13}",

@@ -50,6 +50,8 @@ from jax._src.lib import xla_client
 from jax.experimental import serialize_executable
 from jax.experimental.compilation_cache import compilation_cache
 
+from vgbp_jax import native
+
 HIT_EVENT = "/vgbp/executable_store/hits"  # a jax.monitoring event per executable loaded
 
 _root: Path | None = None
@@ -73,10 +75,11 @@ def enabled() -> Path | None:
 
 @functools.cache
 def source_hash() -> str:
-    """A hash of every Python file of the package: any change of the code makes a new store."""
+    """A hash of every Python and C++ file of the package: any change of the code makes a new
+    store."""
     h = hashlib.sha256()
     package = Path(__file__).parent
-    for path in sorted(package.rglob("*.py")):
+    for path in sorted([*package.rglob("*.py"), *package.rglob("*.cc")]):
         h.update(str(path.relative_to(package)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
@@ -102,7 +105,7 @@ def _jax_settings() -> list:
 
 
 @functools.cache
-def _machine() -> list:
+def machine() -> list:
     """The processor the code is compiled for: a store shared between machines (a network home
     folder) must not hand one machine's vector instructions to another."""
     flags = ""
@@ -130,8 +133,11 @@ def _key(recipe: str, parts: Sequence[Any]) -> str:
             backend.client.platform_version,
             len(jax.devices()),
         ],
-        "machine": _machine(),
+        "machine": machine(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # Which k-NN selection the program calls; computing it registers the compiled one, which
+        # a loaded executable needs before it runs.
+        "native": native.available(),
     }
     return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:32]
 

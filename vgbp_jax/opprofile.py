@@ -8,8 +8,9 @@ metadata that names the JAX operation each instruction came from. Where: ``step`
 instruction inside the loop over a trial's steps, found from the HLO's nesting of ``while`` loops
 and their trip counts; ``trial`` for the rest. What:
 
-- ``k-NN selection``: ``lax.top_k`` over an LLR memory (an XLA:CPU runtime call that partially
-  sorts the N values of each row);
+- ``k-NN selection``: the selection of the K nearest samples of an LLR memory, by the compiled
+  kernel of ``vgbp_jax.native`` (an FFI call) or by ``lax.top_k`` (an XLA:CPU runtime call that
+  partially sorts the N values of each row);
 - ``LAPACK``: factorisations and triangular solves (``jnp.linalg``);
 - ``matrix products``: dots, including the fused ones XLA:CPU hands to YNNPACK;
 - ``memory gather / scatter``: reading neighbours out of, and writing samples into, the memories;
@@ -114,8 +115,8 @@ def kind(info: dict[str, Any]) -> str:
     """What an instruction does, from its opcode, call target and JAX op name (the path of the
     JAX operations it came from: an op inside ``lu`` is LAPACK bookkeeping, whatever it is)."""
     path = info["op_name"].split("/")
-    if info["target"] == "TopK" or path[-1] == "top_k":
-        return "k-NN selection (top_k)"
+    if info["target"] == "TopK" or path[-1] == "top_k" or "smallest_k" in info["target"]:
+        return "k-NN selection"
     if info["target"].startswith("lapack") or LAPACK_OPS.intersection(path):
         return "LAPACK (factorisations, solves)"
     if info["opcode"] == "dot" or path[-1] == "dot_general":

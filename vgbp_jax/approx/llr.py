@@ -39,10 +39,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from vgbp_jax import native
 from vgbp_jax.envs.base import wrap_difference
 
 REPLACEMENT_RULES = ("nearest", "fifo", "random")  # the rules that need only the new sample
@@ -151,7 +151,7 @@ def nearest(
     """Indices of the K nearest valid samples and a 0/1 weight (0 for empty slots picked while the
     memory holds fewer than K samples)."""
     d2 = jnp.where(mem.valid, distance_key(mem.x, q, w, periodic, metric), jnp.inf)
-    _, idx = jax.lax.top_k(-d2, k)
+    idx = native.smallest_k(d2, k)  # lax.top_k(-d2, k)'s indices, by a faster kernel
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 

@@ -1,0 +1,174 @@
+"""The compiled k-NN selection (vgbp_jax.native) against lax.top_k, the order it must reproduce."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from vgbp_jax import config, executables, experiment, native
+from vgbp_jax.approx import llr
+
+has_compiler = shutil.which(os.environ.get("CXX") or "c++") is not None
+compiled = pytest.mark.skipif(not native.available(), reason="the kernel could not be compiled")
+
+SPECIALS = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 1.0, 1.0, -2.0, 3.5])
+
+
+def top_k_indices(x, k):
+    return np.asarray(jax.lax.top_k(-jnp.asarray(x), k)[1])
+
+
+def reference_order(x, k):
+    """The k smallest by IEEE total order, ties by index: NumPy on the float's bit pattern."""
+    bits = np.asarray(x, np.float32).view(np.int32)
+    key = np.where(bits < 0, bits ^ np.int32(0x7FFFFFFF), bits)
+    rows = key.reshape(-1, key.shape[-1])
+    return np.stack([np.lexsort((np.arange(len(r)), r))[:k] for r in rows])
+
+
+@pytest.mark.skipif(not has_compiler, reason="no C++ compiler here")
+def test_kernel_compiles_where_a_compiler_is():
+    assert native.available()
+    assert native.library().exists()
+
+
+@compiled
+@pytest.mark.parametrize("kind", ["normal", "ties", "specials"])
+@pytest.mark.parametrize(
+    ("n", "k"),
+    # the paper's memories, k above the 64 group minima, short rows, k = n, k = 1, a ragged tail
+    [(2500, 30), (2000, 20), (2000, 9), (500, 100), (100, 30), (64, 64), (300, 1), (1000, 64)],
+)
+def test_smallest_k_is_top_k(rng, kind, n, k):
+    x = {
+        "normal": rng.standard_normal((3, n)),
+        "ties": rng.integers(0, 4, (3, n)).astype(float),
+        "specials": rng.choice(SPECIALS, (3, n)),
+    }[kind].astype(np.float32)
+    got = np.asarray(native.smallest_k(jnp.asarray(x), k))
+    np.testing.assert_array_equal(got, top_k_indices(x, k))
+    assert got.dtype == np.int32
+
+
+@compiled
+def test_smallest_k_is_top_k_in_float64(rng, x64):
+    x = np.concatenate([rng.standard_normal((2, 2500)), rng.choice(SPECIALS, (2, 2500))])
+    for k in (1, 30, 100):
+        np.testing.assert_array_equal(native.smallest_k(jnp.asarray(x), k), top_k_indices(x, k))
+
+
+@compiled
+@settings(max_examples=60, deadline=None)
+@given(
+    x=hnp.arrays(
+        np.float32,
+        st.tuples(st.integers(1, 3), st.integers(1, 300)),
+        elements=st.sampled_from(SPECIALS.astype(np.float32)) | st.floats(-5, 5, width=32),
+    ),
+    data=st.data(),
+)
+def test_smallest_k_property(x, data):
+    k = data.draw(st.integers(1, x.shape[-1]))
+    got = np.asarray(native.smallest_k(jnp.asarray(x), k))
+    np.testing.assert_array_equal(got, top_k_indices(x, k))
+    np.testing.assert_array_equal(got, reference_order(x, k))
+
+
+@compiled
+def test_smallest_k_under_jit_and_vmap(rng):
+    x = jnp.asarray(rng.standard_normal((4, 5, 2500)).astype(np.float32))
+    want = top_k_indices(x, 30)
+    np.testing.assert_array_equal(jax.jit(native.smallest_k, static_argnums=1)(x, 30), want)
+    batched = jax.vmap(jax.vmap(lambda r: native.smallest_k(r, 30)))(x)
+    np.testing.assert_array_equal(batched, want)
+    # batched along an inner axis: broadcast_all moves it to the front
+    np.testing.assert_array_equal(
+        jax.vmap(lambda r: native.smallest_k(r, 30), in_axes=1, out_axes=1)(x), want
+    )
+
+
+@compiled
+def test_derivatives_pass_through_a_query(rng):
+    """Indices have no derivative: a query stays differentiable in q, as with top_k."""
+    x = rng.uniform(-3, 3, (200, 3)).astype(np.float32)
+    y = (x @ rng.standard_normal((3, 2))).astype(np.float32)
+    mem = llr.LLRMemory(jnp.asarray(x.T), jnp.asarray(y.T), jnp.ones(200, bool), jnp.int32(200))
+    w = jnp.array([1.0, 0.1, 1.0])
+
+    def predicted(q):
+        return llr.query(mem, q, w, 20, jnp.float32(1e-6), (True, False, False))[:, -1].sum()
+
+    g = jax.grad(predicted)(jnp.array([0.3, 1.0, 0.0]))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_bad_k_is_refused():
+    with pytest.raises(ValueError, match="k = 0"):
+        native.smallest_k(jnp.zeros(5), 0)
+    with pytest.raises(ValueError, match="k = 6"):
+        native.smallest_k(jnp.zeros(5), 6)
+
+
+@compiled
+def test_a_run_is_bitwise_the_same_with_top_k(monkeypatch):
+    """The kernel changes nothing but the speed: every return and the final agents equal."""
+    cfg = config.load("pendulum-vgbp-lstd", {"seeds": 2, "trials": 3})
+    fast = experiment.run(cfg)
+    jax.clear_caches()
+    monkeypatch.setattr(native, "available", lambda: False)
+    slow = experiment.run(cfg)
+    jax.clear_caches()
+    np.testing.assert_array_equal(fast.returns, slow.returns)
+    for a, b in zip(
+        jax.tree.leaves(fast.final_state), jax.tree.leaves(slow.final_state), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+@compiled
+def test_with_the_kernel_the_program_calls_it(rng):
+    x = jnp.asarray(rng.standard_normal((2, 100)).astype(np.float32))
+    text = jax.jit(native.smallest_k, static_argnums=1).lower(x, 5).as_text()
+    assert "vgbp_smallest_k_f32" in text and "top_k" not in text
+
+
+def test_without_the_kernel_the_selection_is_top_k(monkeypatch, rng):
+    monkeypatch.setattr(native, "available", lambda: False)
+    x = jnp.asarray(rng.standard_normal((2, 100)).astype(np.float32))
+    text = jax.jit(lambda x: native.smallest_k(x, 5)).lower(x).as_text()  # a fresh trace
+    assert "top_k" in text and "vgbp_smallest_k" not in text
+    np.testing.assert_array_equal(native.smallest_k(x, 5), top_k_indices(x, 5))
+
+
+def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
+    broken = tmp_path / "cxx"
+    broken.write_text("#!/bin/sh\necho 'no compiler here' >&2\nexit 1\n")
+    broken.chmod(0o755)
+    target = tmp_path / "lib" / "libx.so"
+    with pytest.raises(native.subprocess.CalledProcessError):
+        native._compile(str(broken), target)
+    assert list(target.parent.iterdir()) == []
+    monkeypatch.setenv("CXX", str(broken))
+    monkeypatch.setenv("VGBP_NATIVE_DIR", str(tmp_path))
+    assert native.library.__wrapped__() is None  # uncached: the process's own kernel stays
+
+
+def test_disabled_by_the_environment(monkeypatch):
+    monkeypatch.setenv("VGBP_NATIVE", "0")
+    assert native.library.__wrapped__() is None
+
+
+def test_the_store_keys_programs_by_the_selection(monkeypatch):
+    """A stored executable that calls the kernel must not be loaded where top_k is traced."""
+    with_kernel = executables._key("recipe", [np.zeros(3, np.float32)])
+    other = not native.available()
+    monkeypatch.setattr(native, "available", lambda: other)
+    assert executables._key("recipe", [np.zeros(3, np.float32)]) != with_kernel
