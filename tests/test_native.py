@@ -17,6 +17,7 @@ from vgbp_jax import config, executables, experiment, native
 from vgbp_jax.approx import llr
 
 has_compiler = shutil.which(os.environ.get("CXX") or "c++") is not None
+native_on = os.environ.get("VGBP_NATIVE", "1") != "0"
 compiled = pytest.mark.skipif(not native.available(), reason="the kernel could not be compiled")
 
 SPECIALS = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 1.0, 1.0, -2.0, 3.5])
@@ -28,13 +29,15 @@ def top_k_indices(x, k):
 
 def reference_order(x, k):
     """The k smallest by IEEE total order, ties by index: NumPy on the float's bit pattern."""
-    bits = np.asarray(x, np.float32).view(np.int32)
-    key = np.where(bits < 0, bits ^ np.int32(0x7FFFFFFF), bits)
+    x = np.asarray(x)
+    signed = np.int64 if x.dtype == np.float64 else np.int32
+    bits = x.view(signed)
+    key = np.where(bits < 0, bits ^ signed(np.iinfo(signed).max), bits)
     rows = key.reshape(-1, key.shape[-1])
     return np.stack([np.lexsort((np.arange(len(r)), r))[:k] for r in rows])
 
 
-@pytest.mark.skipif(not has_compiler, reason="no C++ compiler here")
+@pytest.mark.skipif(not (has_compiler and native_on), reason="no C++ compiler, or VGBP_NATIVE=0")
 def test_kernel_compiles_where_a_compiler_is():
     assert native.available()
     assert native.library().exists()
@@ -65,21 +68,32 @@ def test_smallest_k_is_top_k_in_float64(rng, x64):
         np.testing.assert_array_equal(native.smallest_k(jnp.asarray(x), k), top_k_indices(x, k))
 
 
+NAN_PAYLOADS = np.array([0x7FC00001, 0xFFC00000, 0x7F800001, 0xFFFFFFFF], np.uint32).view(
+    np.float32
+)
+
+
 @compiled
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(
     x=hnp.arrays(
         np.float32,
-        st.tuples(st.integers(1, 3), st.integers(1, 300)),
-        elements=st.sampled_from(SPECIALS.astype(np.float32)) | st.floats(-5, 5, width=32),
+        st.tuples(st.integers(1, 3), st.integers(1, 700)),  # rows from 128 on take the bound
+        elements=st.sampled_from([*SPECIALS.astype(np.float32), *NAN_PAYLOADS])
+        | st.floats(-5, 5, width=32),
     ),
+    double=st.booleans(),
     data=st.data(),
 )
-def test_smallest_k_property(x, data):
-    k = data.draw(st.integers(1, x.shape[-1]))
-    got = np.asarray(native.smallest_k(jnp.asarray(x), k))
-    np.testing.assert_array_equal(got, top_k_indices(x, k))
-    np.testing.assert_array_equal(got, reference_order(x, k))
+def test_smallest_k_property(x, double, data):
+    k = data.draw(st.integers(1, min(x.shape[-1], 80)))
+    if double:  # float64 (the conversion quiets signalling NaNs: the reference sees its bits)
+        with np.errstate(invalid="ignore"):
+            x = x.astype(np.float64)
+    want = reference_order(x, k)
+    with jax.enable_x64(double):
+        np.testing.assert_array_equal(top_k_indices(x, k), want)  # the order top_k defines
+        np.testing.assert_array_equal(native.smallest_k(jnp.asarray(x), k), want)
 
 
 @compiled
@@ -96,18 +110,22 @@ def test_smallest_k_under_jit_and_vmap(rng):
 
 
 @compiled
-def test_derivatives_pass_through_a_query(rng):
-    """Indices have no derivative: a query stays differentiable in q, as with top_k."""
+def test_derivatives_through_a_query_are_those_with_top_k(rng, monkeypatch):
+    """Indices have no derivative: a query stays differentiable in q, exactly as with top_k."""
     x = rng.uniform(-3, 3, (200, 3)).astype(np.float32)
-    y = (x @ rng.standard_normal((3, 2))).astype(np.float32)
+    y = np.stack([np.sin(x[:, 0]) * x[:, 2], np.cos(x[:, 1])], 1).astype(np.float32)
     mem = llr.LLRMemory(jnp.asarray(x.T), jnp.asarray(y.T), jnp.ones(200, bool), jnp.int32(200))
     w = jnp.array([1.0, 0.1, 1.0])
 
     def predicted(q):
         return llr.query(mem, q, w, 20, jnp.float32(1e-6), (True, False, False))[:, -1].sum()
 
-    g = jax.grad(predicted)(jnp.array([0.3, 1.0, 0.0]))
-    assert np.all(np.isfinite(np.asarray(g)))
+    q = jnp.array([0.3, 1.0, 0.5])
+    with_kernel = np.asarray(jax.grad(lambda q: predicted(q))(q))
+    monkeypatch.setattr(native, "available", lambda: False)
+    with_top_k = np.asarray(jax.grad(lambda q: predicted(q))(q))  # a fresh trace
+    assert np.all(np.isfinite(with_kernel)) and np.any(with_kernel != 0)
+    np.testing.assert_array_equal(with_kernel, with_top_k)
 
 
 def test_bad_k_is_refused():
@@ -136,8 +154,8 @@ def test_a_run_is_bitwise_the_same_with_top_k(monkeypatch):
 @compiled
 def test_with_the_kernel_the_program_calls_it(rng):
     x = jnp.asarray(rng.standard_normal((2, 100)).astype(np.float32))
-    text = jax.jit(native.smallest_k, static_argnums=1).lower(x, 5).as_text()
-    assert "vgbp_smallest_k_f32" in text and "top_k" not in text
+    text = jax.jit(native.smallest_k, static_argnums=1).lower(x, 5).compile().as_text()
+    assert "vgbp_smallest_k_f32" in text and "TopK" not in text  # top_k's branch folded away
 
 
 def test_without_the_kernel_the_selection_is_top_k(monkeypatch, rng):
@@ -154,11 +172,25 @@ def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
     broken.chmod(0o755)
     target = tmp_path / "lib" / "libx.so"
     with pytest.raises(native.subprocess.CalledProcessError):
-        native._compile(str(broken), target)
+        native._compile([str(broken)], target)
     assert list(target.parent.iterdir()) == []
     monkeypatch.setenv("CXX", str(broken))
     monkeypatch.setenv("VGBP_NATIVE_DIR", str(tmp_path))
+    monkeypatch.delenv("VGBP_NATIVE", raising=False)  # so that it tries to build
     assert native.library.__wrapped__() is None  # uncached: the process's own kernel stays
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cxx", "lib"]  # tried, left nothing
+
+
+def test_no_home_folder_falls_back(monkeypatch):
+    """A container without a home folder: Path.home() raises; the selection is top_k."""
+    for name in ("VGBP_NATIVE", "VGBP_NATIVE_DIR", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(name, raising=False)
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(native.Path, "home", no_home)
+    assert native.library.__wrapped__() is None
 
 
 def test_disabled_by_the_environment(monkeypatch):

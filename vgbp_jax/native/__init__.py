@@ -5,7 +5,7 @@ order of ``lax.top_k(-x, k)`` (ties by the lower index), so the two give bit for
 runs (tested). The compiled version is an XLA FFI kernel (``smallest_k.cc``): 2.0 us for a row
 of 2,500 distances of a real model memory against 3.3 us for XLA:CPU's ``top_k`` (10 rows a
 step inside a ``lax.scan``, measured); in the profile of a VGBP-LSTD run the k-NN selection fell
-from a quarter of the time to 8%, and the whole command took about a fifth less (README,
+from 23% of the time to 9%, and the whole warm command took a quarter less (README,
 Performance).
 
 The kernel is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
@@ -24,6 +24,7 @@ import functools
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -41,8 +42,11 @@ _TARGETS = {
 _FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]
 
 
-def _compiler() -> str | None:
-    return shutil.which(os.environ.get("CXX") or "c++")
+def _compiler() -> list[str] | None:
+    """The compiler command: ``$CXX`` (it may carry arguments, ``ccache g++``), else ``c++``."""
+    words = shlex.split(os.environ.get("CXX") or "c++")
+    found = shutil.which(words[0]) if words else None
+    return [found, *words[1:]] if found else None
 
 
 def build_dir() -> Path:
@@ -55,25 +59,33 @@ def build_dir() -> Path:
     return base / "vgbp-jax" / "native"
 
 
-def _library_name(compiler: str) -> str:
+def _library_name(compiler: list[str]) -> str:
+    """A file name that changes with anything the library depends on: the source, jaxlib (its
+    FFI headers), the compiler (its command, and the binary it resolves to with its size and
+    time: an upgrade changes them, and asking its version would cost every start a process),
+    the flags and the processor."""
     import jaxlib
 
     from vgbp_jax.executables import machine
 
+    binary = Path(compiler[0]).resolve()
+    stat = binary.stat()
     h = hashlib.sha256(SOURCE.read_bytes())
-    for part in [jaxlib.__version__, compiler, *_FLAGS, *machine()]:
+    for part in [jaxlib.__version__, *compiler, binary, stat.st_size, stat.st_mtime_ns]:
+        h.update(str(part).encode())
+    for part in [*_FLAGS, *machine()]:
         h.update(str(part).encode())
     return f"libvgbp_smallest_k-{h.hexdigest()[:16]}.so"
 
 
-def _compile(compiler: str, target: Path) -> None:
+def _compile(compiler: list[str], target: Path) -> None:
     """Compile the kernel to ``target``, through a temporary file beside it: processes that
     compile at once (test workers) each replace it with a complete library."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".build-", suffix=".so")
     os.close(fd)
     try:
-        command = [compiler, *_FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+        command = [*compiler, *_FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
         subprocess.run(command, check=True, capture_output=True, timeout=300)
         os.replace(tmp, target)
     finally:
@@ -84,20 +96,21 @@ def _compile(compiler: str, target: Path) -> None:
 @functools.cache
 def library() -> Path | None:
     """The compiled kernel, built if needed and registered with XLA; None where it cannot be
-    (``VGBP_NATIVE=0``, no compiler, a failed build): then ``smallest_k`` is ``lax.top_k``."""
+    (``VGBP_NATIVE=0``, Windows, no compiler, a failed build, no cache folder): then
+    ``smallest_k`` is ``lax.top_k``. Never raises: the kernel only makes runs faster."""
     if os.environ.get("VGBP_NATIVE", "1") == "0" or platform.system() == "Windows":
         return None
-    compiler = _compiler()
-    if compiler is None:
-        return None
     try:
+        compiler = _compiler()
+        if compiler is None:
+            return None
         path = build_dir() / _library_name(compiler)
         if not path.exists():
             _compile(compiler, path)
         lib = ctypes.cdll.LoadLibrary(str(path))
         for name in _TARGETS.values():
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
-    except (OSError, subprocess.SubprocessError, AttributeError):
+    except Exception:  # any failure (no home folder, a broken compiler): fall back
         return None
     return path
 
@@ -110,17 +123,23 @@ def available() -> bool:
 def smallest_k(x: jax.Array, k: int) -> jax.Array:
     """Indices (int32) of the ``k`` smallest entries along the last axis of ``x``, smallest
     first, ties by the lower index: ``lax.top_k(-x, k)[1]``, computed by the compiled kernel
-    where it is available and ``x`` is float32 or float64 on the CPU."""
+    where it is available, ``x`` is float32 or float64 and the program runs on the CPU."""
     x = jnp.asarray(x)
     if not (1 <= k <= x.shape[-1]):
         raise ValueError(f"k = {k} must be in 1 .. {x.shape[-1]}")
     target = _TARGETS.get(np.dtype(x.dtype))
-    if target is None or jax.default_backend() != "cpu" or not available():
+
+    def top_k(x):
         return jax.lax.top_k(-x, k)[1]
+
+    if target is None or not available():
+        return top_k(x)
     call = jax.ffi.ffi_call(
         target,
         jax.ShapeDtypeStruct((*x.shape[:-1], k), jnp.int32),
         vmap_method="broadcast_all",  # the kernel takes any leading dimensions as rows
     )
-    # Indices have no derivative; without a tangent the call needs no differentiation rule.
-    return call(jax.lax.stop_gradient(x))
+    # Indices have no derivative; without a tangent the call needs no differentiation rule. The
+    # kernel is registered for the CPU only: on whichever platform the program is lowered for
+    # (not the default one), another gets top_k; XLA folds the unused branch away.
+    return jax.lax.platform_dependent(jax.lax.stop_gradient(x), cpu=call, default=top_k)
