@@ -69,6 +69,9 @@ def test_json_has_the_keys_and_sane_numbers(tiny):
     m = report["machine"]
     assert m["cpu_count"] >= 1 and m["device_count"] >= 1 and m["jax"] and m["devices"]
     assert m["compilation_cache"] is None  # --no-cache
+    from vgbp_jax import native
+
+    assert m["knn_selection"] == ("native" if native.available() else "lax.top_k")
 
     [e] = report["experiments"]
     assert (e["name"], e["seeds"], e["trials"], e["devices"]) == (NAME, 2, 2, 1)
