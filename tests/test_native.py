@@ -47,8 +47,23 @@ def test_kernel_compiles_where_a_compiler_is():
 @pytest.mark.parametrize("kind", ["normal", "ties", "specials"])
 @pytest.mark.parametrize(
     ("n", "k"),
-    # the paper's memories, k above the 64 group minima, short rows, k = n, k = 1, a ragged tail
-    [(2500, 30), (2000, 20), (2000, 9), (500, 100), (100, 30), (64, 64), (300, 1), (1000, 64)],
+    # the paper's memories (the manipulator's: 5000, 80), each group count (64 to 512), rows too
+    # short for a bound, k = n, k = 1, ragged tails
+    [
+        (2500, 30),
+        (2000, 20),
+        (2000, 9),
+        (5000, 80),
+        (300, 40),
+        (700, 100),
+        (3000, 200),
+        (500, 100),
+        (100, 30),
+        (64, 64),
+        (300, 1),
+        (1000, 64),
+        (1500, 300),
+    ],
 )
 def test_smallest_k_is_top_k(rng, kind, n, k):
     x = {
@@ -78,7 +93,7 @@ NAN_PAYLOADS = np.array([0x7FC00001, 0xFFC00000, 0x7F800001, 0xFFFFFFFF], np.uin
 @given(
     x=hnp.arrays(
         np.float32,
-        st.tuples(st.integers(1, 3), st.integers(1, 700)),  # rows from 128 on take the bound
+        st.tuples(st.integers(1, 3), st.integers(1, 1200)),  # from 128 on: a bound
         elements=st.sampled_from([*SPECIALS.astype(np.float32), *NAN_PAYLOADS])
         | st.floats(-5, 5, width=32),
     ),
@@ -86,7 +101,7 @@ NAN_PAYLOADS = np.array([0x7FC00001, 0xFFC00000, 0x7F800001, 0xFFFFFFFF], np.uin
     data=st.data(),
 )
 def test_smallest_k_property(x, double, data):
-    k = data.draw(st.integers(1, min(x.shape[-1], 80)))
+    k = data.draw(st.integers(1, min(x.shape[-1], 160)))
     if double:  # float64 (the conversion quiets signalling NaNs: the reference sees its bits)
         with np.errstate(invalid="ignore"):
             x = x.astype(np.float64)

@@ -6,10 +6,10 @@
 // same indices as top_k, so a run's numbers do not change (tested bit for bit).
 //
 // Why: XLA:CPU's top_k partially sorts an index array through a comparator, about 3 us for one
-// row of 2500 samples. Here an upper bound on the k-th smallest comes from 64 group minima
-// (groups i mod 64: any k of them are k distinct entries, so their k-th smallest bounds the
-// row's from above), one vectorised pass keeps the few entries below it (a few dozen of 2500
-// in a run), and only those are sorted.
+// row of 2500 samples. Here an upper bound on the k-th smallest comes from the minima of 64 or
+// more groups (groups i mod G: any k of them are k distinct entries, so their k-th smallest
+// bounds the row's from above), one vectorised pass keeps the few entries below it (a few
+// dozen of 2500 in a run), and only those are sorted.
 
 #include <algorithm>
 #include <cstdint>
@@ -48,24 +48,34 @@ struct Candidate {
   }
 };
 
-constexpr int64_t kGroups = 64;
-
-// An upper bound on the k-th smallest key of x[0..n): the k-th smallest of the group minima.
-// Needs k <= kGroups <= n. The minimum of a group is one of its entries whichever it picks
-// among equal or unordered values, so the bound holds for any input.
-template <typename T>
+// An upper bound on the k-th smallest key of x[0..n): the k-th smallest of the minima of G
+// interleaved groups (i mod G). Needs k <= G <= n. The minimum of a group is one of its entries
+// whichever it picks among equal or unordered values, so the bound holds for any input.
+template <int64_t G, typename T>
 auto key_bound(const T* x, int64_t n, int64_t k) {
-  alignas(64) T lowest[kGroups];
-  std::copy(x, x + kGroups, lowest);
-  const int64_t full = n / kGroups * kGroups;
-  for (int64_t i = kGroups; i < full; i += kGroups)
-    for (int64_t j = 0; j < kGroups; ++j) lowest[j] = x[i + j] < lowest[j] ? x[i + j] : lowest[j];
+  alignas(64) T lowest[G];
+  std::copy(x, x + G, lowest);
+  const int64_t full = n / G * G;
+  for (int64_t i = G; i < full; i += G)
+    for (int64_t j = 0; j < G; ++j) lowest[j] = x[i + j] < lowest[j] ? x[i + j] : lowest[j];
   for (int64_t i = full; i < n; ++i)
     lowest[i - full] = x[i] < lowest[i - full] ? x[i] : lowest[i - full];
-  decltype(order_key(T{})) keys[kGroups];
-  for (int64_t j = 0; j < kGroups; ++j) keys[j] = order_key(lowest[j]);
-  std::nth_element(keys, keys + (k - 1), keys + kGroups);
+  decltype(order_key(T{})) keys[G];
+  for (int64_t j = 0; j < G; ++j) keys[j] = order_key(lowest[j]);
+  std::nth_element(keys, keys + (k - 1), keys + G);
   return keys[k - 1];
+}
+
+// The bound with at least 2k groups (64 at least: the paper's K of 9 to 30 over 2,000 to 2,500
+// samples keep about 39 candidates that way) and groups of two entries or more; without one,
+// the largest key, so that every entry is a candidate.
+template <typename T>
+auto bound_for(const T* x, int64_t n, int64_t k) {
+  if (k <= 32 && n >= 128) return key_bound<64>(x, n, k);
+  if (k <= 64 && n >= 256) return key_bound<128>(x, n, k);
+  if (k <= 128 && n >= 512) return key_bound<256>(x, n, k);
+  if (k <= 256 && n >= 1024) return key_bound<512>(x, n, k);
+  return std::numeric_limits<decltype(order_key(T{}))>::max();
 }
 
 // Appends the entries of x[begin..n) with key <= bound; returns the new count.
@@ -112,8 +122,7 @@ void smallest_row(const T* x, int64_t n, int64_t k, int32_t* out,
   using K = decltype(order_key(T{}));
   scratch.resize(n);
   Candidate<T>* c = scratch.data();
-  const K bound = (k <= kGroups && n >= 2 * kGroups) ? key_bound(x, n, k)
-                                                     : std::numeric_limits<K>::max();
+  const K bound = bound_for(x, n, k);
   const int64_t m = collect(x, 0, n, bound, c, 0);
   if (m > k) std::nth_element(c, c + (k - 1), c + m);
   std::sort(c, c + k);
