@@ -196,6 +196,27 @@ def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cxx", "lib"]  # tried, left nothing
 
 
+def test_a_new_build_removes_month_old_libraries_of_other_versions(tmp_path):
+    fake = tmp_path / "cxx"  # a "compiler" that writes its -o file
+    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n')
+    fake.chmod(0o755)
+    folder = tmp_path / "native"
+    folder.mkdir()
+    old, recent = (folder / f"libvgbp_smallest_k-{n}.so" for n in ("old", "new"))
+    other = folder / "unrelated.so"
+    for path in (old, recent, other):
+        path.write_text("")
+    month = 31 * 86400
+    os.utime(old, (old.stat().st_atime - month, old.stat().st_mtime - month))
+    os.utime(other, (other.stat().st_atime - month, other.stat().st_mtime - month))
+    native._compile([str(fake)], folder / "libvgbp_smallest_k-current.so")
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "libvgbp_smallest_k-current.so",
+        "libvgbp_smallest_k-new.so",
+        "unrelated.so",
+    ]
+
+
 def test_no_home_folder_falls_back(monkeypatch):
     """A container without a home folder: Path.home() raises; the selection is top_k."""
     for name in ("VGBP_NATIVE", "VGBP_NATIVE_DIR", "XDG_CACHE_HOME"):

@@ -28,6 +28,7 @@ import shlex
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -91,6 +92,20 @@ def _compile(compiler: list[str], target: Path) -> None:
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+    _remove_stale(target)
+
+
+STALE_DAYS = 30
+
+
+def _remove_stale(current: Path) -> None:
+    """Libraries of other versions (source, jaxlib, compiler) that were built more than
+    STALE_DAYS ago: an installation that still uses one builds it again (seconds)."""
+    cutoff = time.time() - STALE_DAYS * 86400
+    for old in current.parent.glob("libvgbp_smallest_k-*.so"):
+        with contextlib.suppress(OSError):
+            if old != current and old.stat().st_mtime < cutoff:
+                old.unlink()
 
 
 @functools.cache
