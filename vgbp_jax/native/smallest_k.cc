@@ -2,8 +2,9 @@
 //
 // vgbp_smallest_k_{f32,f64}: for each row of x (the distances of a query to the N samples of a
 // memory), the indices of its k smallest entries, ordered exactly as lax.top_k(-x, k) orders
-// them: by the IEEE total order of the value (-0 < +0, NaN last), ties by the lower index. The
-// same indices as top_k, so a run's numbers do not change (tested bit for bit).
+// them: by the IEEE total order of the value (-NaN < -inf < ... < -0 < +0 < ... < inf < NaN),
+// ties by the lower index. The same indices as top_k, so a run's numbers do not change (tested
+// bit for bit).
 //
 // Why: XLA:CPU's top_k partially sorts an index array through a comparator, about 3 us for one
 // row of 2500 samples. Here an upper bound on the k-th smallest comes from the minima of 64 or
