@@ -197,17 +197,16 @@ def _outputs(args: argparse.Namespace) -> Path | None:
 
 
 def _check_writable(option: str, path: Path | None) -> None:
+    from vgbp_jax import files
+
+    # up front: matplotlib would refuse a --plot suffix only after the whole benchmark
     if path is None:
         return
     if path.is_dir():
         raise cli.UsageError(f"{option} {path} is a directory")
-    if not path.parent.is_dir():
-        raise cli.UsageError(f"{option} {path}: directory {path.parent} does not exist")
-    if not os.access(path.parent, os.W_OK):
-        raise cli.UsageError(f"{option} {path}: directory {path.parent} is not writable")
-    if option == "--plot" and path.suffix.lower() not in (".png", ".pdf", ".svg"):
-        # matplotlib would refuse it only after the whole benchmark
-        raise cli.UsageError(f"{option} {path}: expected a .png, .pdf or .svg file")
+    problem = files.file_problem(option, path, files.FIGURE_SUFFIXES if option == "--plot" else ())
+    if problem:
+        raise cli.UsageError(problem)
 
 
 def _progress(enabled: bool) -> Callable[[str], None]:

@@ -146,15 +146,16 @@ def cmd_plot(args) -> int:
     for d in args.dirs:
         if not (d / "summary.json").is_file() or not (d / "results.nc").is_file():
             raise UsageError(f"{d} holds no run results (summary.json and results.nc)")
-    if args.out.suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise UsageError(f"--out {args.out}: expected a .png, .pdf or .svg file")
-    if not args.out.parent.is_dir():
-        raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
-    for folder in (args.out.parent, *args.dirs):  # the maps and trajectories go into each DIR
+    from vgbp_jax import files
+
+    problem = files.file_problem("--out", args.out, files.FIGURE_SUFFIXES)
+    if problem:
+        raise UsageError(problem)
+    for folder in args.dirs:  # the maps and trajectories go into each DIR
         if not os.access(folder, os.W_OK):
             raise UsageError(f"{folder} is not writable (vgbp plot writes its figures there)")
 
-    from vgbp_jax import files, plots, results
+    from vgbp_jax import plots, results
 
     summaries = [results.load_summary(d) for d in args.dirs]
     datasets = [results.open_results(d) for d in args.dirs]
@@ -434,8 +435,9 @@ def cache_dir() -> Path:
     """Where compiled programs are kept between runs: $VGBP_CACHE_DIR, else the user cache."""
     if os.environ.get("VGBP_CACHE_DIR"):
         return Path(os.environ["VGBP_CACHE_DIR"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "vgbp-jax" / "xla"
+    from vgbp_jax import files
+
+    return files.user_cache() / "xla"
 
 
 def enable_compilation_cache() -> None:

@@ -1,4 +1,5 @@
-"""Writing results safely: the output folder's check and atomic writes.
+"""Writing results safely: the checks of output folders and files, atomic writes, and the user
+cache folder.
 
 Kept apart from ``results`` (which imports xarray, pandas and SciPy: 0.3-0.5 s) so that the
 command line can check ``--out`` before a run without paying those imports on the main thread;
@@ -24,6 +25,28 @@ def out_folder_problem(out: Path) -> str | None:
     if not parent.is_dir() or not os.access(parent, os.W_OK):
         return f"--out {out}: {parent} is not a writable directory"
     return None
+
+
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # the figure formats the commands write
+
+
+def file_problem(option: str, path: Path, suffixes: tuple[str, ...] = ()) -> str | None:
+    """Why the file ``path``, given as ``option``, cannot be written, or None if it can: in an
+    existing writable folder, and with one of ``suffixes`` where they are given."""
+    path = Path(path)
+    if suffixes and path.suffix.lower() not in suffixes:
+        *first, last = suffixes
+        return f"{option} {path}: expected a {', '.join(first)} or {last} file"
+    if not path.parent.is_dir():
+        return f"{option} {path}: folder {path.parent} does not exist"
+    if not os.access(path.parent, os.W_OK):
+        return f"{option} {path}: folder {path.parent} is not writable"
+    return None
+
+
+def user_cache() -> Path:
+    """The package's folder in the user cache: $XDG_CACHE_HOME/vgbp-jax, else ~/.cache/vgbp-jax."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vgbp-jax"
 
 
 def atomic_write(path: Path, write) -> None:

@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vgbp_jax import files
+
 SOURCE = Path(__file__).with_name("smallest_k.cc")
 _TARGETS = {
     np.dtype(np.float32): "vgbp_smallest_k_f32",
@@ -56,8 +58,7 @@ def build_dir() -> Path:
     is part of the installation, built once, like a compiled extension."""
     if os.environ.get("VGBP_NATIVE_DIR"):
         return Path(os.environ["VGBP_NATIVE_DIR"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "vgbp-jax" / "native"
+    return files.user_cache() / "native"
 
 
 def _library_name(compiler: list[str]) -> str:
@@ -71,10 +72,9 @@ def _library_name(compiler: list[str]) -> str:
 
     binary = Path(compiler[0]).resolve()
     stat = binary.stat()
+    parts = [jaxlib.__version__, *compiler, binary, stat.st_size, stat.st_mtime_ns, *_FLAGS]
     h = hashlib.sha256(SOURCE.read_bytes())
-    for part in [jaxlib.__version__, *compiler, binary, stat.st_size, stat.st_mtime_ns]:
-        h.update(str(part).encode())
-    for part in [*_FLAGS, *machine()]:
+    for part in [*parts, *machine()]:
         h.update(str(part).encode())
     return f"libvgbp_smallest_k-{h.hexdigest()[:16]}.so"
 
