@@ -201,3 +201,29 @@ def test_woodbury_float32_close_to_solve_after_20_trials(rng):
         assert np.abs(solve[k] - exact[k]).max() <= 1e-4 * scale, k
         assert np.abs(wood[k] - exact[k]).max() <= 1e-4 * scale, k
         assert np.abs(wood[k] - solve[k]).max() <= 1e-4 * scale, k
+
+
+def _sparse_update_script():
+    """benchmarks/sparse_update.py, the sparse-feature variant measured and not kept (README)."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "sparse_update.py"
+    spec = importlib.util.spec_from_file_location("sparse_update", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_sparse_feature_update_of_the_benchmark_equals_the_shipped_one():
+    """The benchmark's variant (traces moved onto the temporal differences, features cut to a
+    7 x 7 window) computes the shipped update, so its timing compares like with like; a 1 x 1
+    window is visibly different, so the comparison can fail."""
+    script = _sparse_update_script()
+    c, states, r = script.trajectories(2, steps=30)
+    ref = jax.jit(jax.vmap(script.dense_update))(c, states, r)
+    scale = float(jnp.max(jnp.abs(ref)))
+    for w, close in ((3, True), (0, False)):
+        sparse = jax.vmap(lambda c, s, r, w=w: script.sparse_update(c, s, r, w))
+        err = float(jnp.max(jnp.abs(jax.jit(sparse)(c, states, r) - ref))) / scale
+        assert (err < 1e-5) == close, (w, err)
