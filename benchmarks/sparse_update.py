@@ -29,8 +29,6 @@ import numpy as np
 from vgbp_jax.approx import lstd, rbf
 
 COUNTS, T, GAMMA, LAMBDA = (20, 20), 100, 0.97, 0.3
-
-
 GRID = rbf.make_grid(COUNTS, [-math.pi, -25.0], [math.pi, 25.0], (True, False), jnp.float32)
 
 
