@@ -23,7 +23,8 @@ import sys
 import threading
 from pathlib import Path
 
-import numpy as np
+# NumPy (and JAX) are imported inside the commands, not here: a Ctrl-C during an import at module
+# level, before ``main`` catches it, ended in a traceback (measured: 0.1-0.8 s into start-up).
 
 PROG = "vgbp"
 
@@ -68,6 +69,13 @@ def _positive_float(text: str) -> float:
 _nonnegative_int = _int_at_least(0)
 
 
+def _out_path(text: str) -> Path:
+    """An argparse type: a path that is not empty (Path("") would be the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a path, got an empty one")
+    return Path(text)
+
+
 def add_devices_argument(parser: argparse.ArgumentParser, what: str = "seeds") -> None:
     parser.add_argument(
         "--devices",
@@ -86,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seeds", type=_positive_int, help="number of seeds (default: the TOML's)")
     run.add_argument("--seed", type=_nonnegative_int, help="first seed index (default 0)")
     run.add_argument("--trials", type=_positive_int, help="trials per seed (default: the TOML's)")
-    run.add_argument("--out", type=Path, help="output directory (default runs/EXPERIMENT)")
+    run.add_argument("--out", type=_out_path, help="output directory (default runs/EXPERIMENT)")
     run.add_argument(
         "--set",
         dest="overrides",
@@ -112,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="overwrite results already in --out")
     sweep = sub.add_parser("sweep", help="run a grid of experiments, as few programs as possible")
     sweep.add_argument("sweep", help="name of a sweep file in sweeps/ (without .toml) or a path")
-    sweep.add_argument("--out", type=Path, help="output directory (default runs/SWEEP)")
+    sweep.add_argument("--out", type=_out_path, help="output directory (default runs/SWEEP)")
     add_devices_argument(sweep, "runs")
     sweep.add_argument(
         "--memory-gb",
@@ -135,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="output folders of runs")
     plot.add_argument(
-        "--out", type=Path, default=Path("comparison.png"), help="comparison figure to write"
+        "--out", type=_out_path, default=Path("comparison.png"), help="comparison figure to write"
     )
     plot.add_argument("--seed", type=_nonnegative_int, help="seed of the maps (default: first)")
     return parser
@@ -155,10 +163,9 @@ def cmd_plot(args) -> int:
         if not os.access(folder, os.W_OK):
             raise UsageError(f"{folder} is not writable (vgbp plot writes its figures there)")
 
-    from vgbp_jax import plots, results
+    from vgbp_jax import plots
 
-    summaries = [results.load_summary(d) for d in args.dirs]
-    datasets = [results.open_results(d) for d in args.dirs]
+    summaries, datasets = zip(*(_read_run(d) for d in args.dirs), strict=True)
     for d, ds in zip(args.dirs, datasets, strict=True):
         if args.seed is not None and args.seed not in ds.seed.values:
             raise UsageError(f"{d} has no seed {args.seed}")
@@ -176,7 +183,36 @@ def cmd_plot(args) -> int:
     return 0
 
 
+# The summary keys the comparison figure reads, and the type each must have.
+PLOTTED_KEYS = {"returns_mean": list, "ci95_low": list, "ci95_high": list, "algorithm": str}
+PLOTTED_KEYS.update(seeds=int, env=str, trial_seconds=float)
+
+
+def _read_run(folder: Path):
+    """A run folder's summary and loaded dataset; UsageError in one line if either is damaged
+    (cut short, bytes changed: not what ``vgbp run`` wrote)."""
+    from vgbp_jax import results
+
+    try:
+        summary = results.load_summary(folder)
+        wrong = [k for k, kind in PLOTTED_KEYS.items() if not isinstance(summary.get(k), kind)]
+        if wrong:
+            raise ValueError(f"no valid {wrong[0]!r}")
+    except (ValueError, AttributeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{folder}/summary.json is damaged ({exc}); run it again") from None
+    try:
+        ds = results.open_results(folder)
+    except results.DamagedResults as exc:
+        raise UsageError(f"{exc}; run it again") from None
+    if "returns" not in ds or "seed" not in ds.coords:
+        raise UsageError(f"{folder}/results.nc holds no returns; run it again")
+    return summary, ds
+
+
 def cmd_sweep(args) -> int:
+    import numpy as np
+
+    from vgbp_jax import files
     from vgbp_jax import sweep as sweeps
 
     spec = sweeps.load(args.sweep, devices=args.devices or 0, memory_gb=args.memory_gb)
@@ -209,28 +245,35 @@ def cmd_sweep(args) -> int:
         if bar is not None:
             bar.unpause()
 
-    sweeps.prepare_out(out, spec, args.force)
-    try:
-        res = sweeps.run(
-            spec,
-            out,
-            on_trial=None if args.no_progress else on_trial,
-            on_chunk=on_chunk,
-            plan=plan,
-            on_compiled=on_compiled,
-        )
-    finally:
-        if bar is not None:
-            bar.close()
-    if not np.isfinite(res.returns).all():
-        p, s, t = np.argwhere(~np.isfinite(res.returns))[0]
-        print(
-            f"{PROG}: error: {spec.name}: non-finite return at point {p}, seed {s}, trial "
-            f"{t + 1}; no index written",
-            file=sys.stderr,
-        )
-        return 1
-    index = sweeps.write(spec, res, out)
+    groups = sweeps.layout(spec, None if args.no_progress else on_trial)
+    with files.locked(out):
+        sweeps.check_out(out, spec, args.force)  # again, now that no other command writes there
+        resume = sweeps.Resume(set(), [], []) if args.force else sweeps.scan(spec, groups, out)
+        for _, why in resume.damaged:
+            print(f"{PROG}: damaged chunk computed again: {why}", file=sys.stderr)
+        sweeps.prepare_out(out, spec, args.force)
+        try:
+            res = sweeps.run(
+                spec,
+                out,
+                on_chunk=on_chunk,
+                plan=plan,
+                on_compiled=on_compiled,
+                groups=groups,
+                resume=resume,
+            )
+        finally:
+            if bar is not None:
+                bar.close()
+        if not np.isfinite(res.returns).all():
+            p, s, t = np.argwhere(~np.isfinite(res.returns))[0]
+            print(
+                f"{PROG}: error: {spec.name}: non-finite return at point {p}, seed {s}, trial "
+                f"{t + 1}; no index written",
+                file=sys.stderr,
+            )
+            return 1
+        index = sweeps.write(spec, res, out)
     print(
         f"{spec.name}: {len(spec.points)} points x {spec.seeds} seeds in {index['programs']} "
         f"program(s); compile {res.compile_seconds:.1f} s, run {res.run_seconds:.1f} s, "
@@ -290,7 +333,7 @@ def _run_config(args) -> dict:
 def _check_out(out: Path, force: bool) -> None:
     from vgbp_jax import files  # not results: its xarray import waits for the run (cmd_run)
 
-    problem = files.out_folder_problem(out)
+    problem = files.out_folder_problem(out) or files.wrong_kind_problem(out, "run")
     if problem:
         raise UsageError(problem)
     if out.is_dir() and (out / "summary.json").exists() and not force:
@@ -303,6 +346,16 @@ def cmd_run(args) -> int:
     _check_out(out, args.force)
 
     _setup_jax(args)
+    from vgbp_jax import files
+
+    with files.locked(out):
+        _check_out(out, args.force)  # again, now that no other command writes there
+        return _run_into(args, cfg, out)
+
+
+def _run_into(args, cfg: dict, out: Path) -> int:
+    """``vgbp run`` once its folder is checked and held: run, then write the results."""
+    import numpy as np
 
     from vgbp_jax import experiment
 
@@ -378,9 +431,9 @@ def cmd_run(args) -> int:
     )
     attrs = {"experiment": cfg["experiment"], "config": cfg}
     out.mkdir(parents=True, exist_ok=True)
-    # An earlier run's summary (--force) goes first: written last, it marks a whole run, and
-    # must not stand beside this run's files should writing them fail.
-    (out / "summary.json").unlink(missing_ok=True)
+    # An earlier run's files (--force) go first, its summary first of all: written last, it
+    # marks a whole run, and must not stand beside this run's files should writing them fail.
+    files.remove_outputs(out, files.RUN_OUTPUTS)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         # The learning curve needs only the summary: drawn (in memory, 0.3 s) while the devices
         # evaluate the final policies and the main thread waits for them.
@@ -512,12 +565,12 @@ def _main(argv: list[str] | None) -> int:
     except UsageError as exc:
         return _usage_error(exc)
     host_devices(getattr(args, "devices", None) or 0)
-    from vgbp_jax import config  # imports JAX: after the device flag is set
+    from vgbp_jax import config, files  # config imports JAX: after the device flag is set
 
     commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}
     try:
         return commands[args.command](args)
-    except (UsageError, config.ConfigError) as exc:
+    except (UsageError, config.ConfigError, files.FolderBusy) as exc:
         return _usage_error(exc)
     except OSError as exc:  # a file that cannot be written or read: disk full, no permission, ...
         # Every file goes to a temporary name first (files.atomic_write), so none is left

@@ -410,6 +410,9 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     return cfg
 
 
+SEED_LIMIT = 2**31  # every seed index must be below it
+
+
 def _check_consistency(cfg: dict[str, Any]) -> None:
     env = ENVS[cfg["env.name"]]
     d, a = env.state_dim, env.action_dim
@@ -417,6 +420,11 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
     if not name or name in (".", "..") or any(c in name for c in "/\\"):
         # it names the default output folder, runs/NAME: a path there could write anywhere
         raise ConfigError(f"experiment: {name!r} must be a plain name, not a path")
+    last = cfg["seed"] + cfg["seeds"] - 1
+    if last >= SEED_LIMIT:  # stored as int32 in results.nc, used as uint32 in the keys
+        raise ConfigError(
+            f"seed: the seed indices {cfg['seed']} .. {last} go past {SEED_LIMIT - 1}"
+        )
     lengths = {
         "critic.rbf.counts": d,
         "critic.rbf.low": d,

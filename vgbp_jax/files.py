@@ -8,8 +8,12 @@ they happen in a thread while the run computes (``cli.cmd_run``).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -25,6 +29,124 @@ def out_folder_problem(out: Path) -> str | None:
     if not parent.is_dir() or not os.access(parent, os.W_OK):
         return f"--out {out}: {parent} is not a writable directory"
     return None
+
+
+# What each command writes into its folder: a folder holds one kind of result, and --force
+# removes all of its kind's files, so that none of an earlier result is left beside a new one.
+RUN_OUTPUTS = (
+    "summary.json",
+    "results.nc",
+    "learning_curve.png",
+    "policy_map.png",
+    "trajectory.png",
+)
+SWEEP_OUTPUTS = (
+    "sweep.json",
+    "index.json",
+    "results.nc",
+    "sensitivity.png",
+    "comparison.png",
+    "table.csv",
+    "table.md",
+    "chunks",
+    "points",
+)
+OUTPUT_FOLDERS = ("chunks", "points")  # the outputs that are folders
+RUN_MARKS = ("summary.json", "learning_curve.png")  # results.nc is in both: no mark
+SWEEP_MARKS = ("sweep.json", "index.json", "chunks", "points")
+LOCK_NAME = ".vgbp.lock"
+
+
+def folder_kind(out: Path) -> str | None:
+    """The command (run, sweep) whose files ``out`` holds, None if it holds neither's."""
+    for kind, marks in (("sweep", SWEEP_MARKS), ("run", RUN_MARKS)):
+        if any((Path(out) / name).exists() for name in marks):
+            return kind
+    return None
+
+
+def wrong_kind_problem(out: Path, kind: str) -> str | None:
+    """Why the command ``kind`` (run, sweep) must not write into ``out``: another kind's results
+    are there (even with --force: the user may have mistyped a folder of other results)."""
+    found = folder_kind(out)
+    if found is None or found == kind:
+        return None
+    return (
+        f"--out {out} holds a {found}'s results, not a {kind}'s; choose another folder "
+        "(or delete it)"
+    )
+
+
+def is_empty(out: Path) -> bool:
+    """No file in ``out`` but a lock or an interrupted write's temporary file."""
+    return not any(p for p in Path(out).iterdir() if not _ours(p))
+
+
+def _ours(p: Path) -> bool:
+    return p.name == LOCK_NAME or is_temporary(p)
+
+
+def is_temporary(p: Path) -> bool:
+    """A temporary file of ``atomic_write``, which a killed command may leave."""
+    return p.name.startswith(".") and ".tmp-" in p.name
+
+
+def remove_outputs(out: Path, names: tuple[str, ...]) -> None:
+    """Remove the files and folders ``names`` from ``out`` (a --force start over)."""
+    for name in names:
+        path = Path(out) / name
+        if name in OUTPUT_FOLDERS and path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.is_symlink() or not path.is_dir():  # a folder where a file goes stays: the
+            path.unlink(missing_ok=True)  # write there fails, in one line
+
+
+def remove_temporaries(out: Path) -> None:
+    """The temporary files killed writes left in ``out`` and its subfolders (call it holding
+    ``locked(out)``: no other command then writes there)."""
+    for path in Path(out).rglob(".*.tmp-*"):
+        if path.is_file() and is_temporary(path):
+            path.unlink(missing_ok=True)
+
+
+class FolderBusy(Exception):
+    """Another command is writing into the folder (reported in one line, exit status 2)."""
+
+
+@contextlib.contextmanager
+def locked(out: Path) -> Iterator[None]:
+    """Hold the folder ``out`` (created if missing) for one command: a second command into it
+    is refused (``FolderBusy``) while this one runs. An exclusive ``flock`` on ``out/.vgbp.lock``,
+    which the system releases when the process ends however it ends; the file is removed on a
+    normal exit (and ``out`` too, if this created it and it is still empty). Temporary files of
+    killed writes are removed once the folder is held."""
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_NAME
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise FolderBusy(
+                f"--out {out} is being written by another vgbp command; wait for it to end or "
+                "choose another folder"
+            ) from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break  # else its holder removed the file between our open and lock: again
+        os.close(fd)
+    try:
+        remove_temporaries(out)
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+        os.close(fd)
+        if created:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only if empty
 
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # the figure formats the commands write

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
-import platform
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +12,7 @@ import numpy as np
 import xarray as xr
 from scipy import special
 
+from vgbp_jax import provenance
 from vgbp_jax.files import atomic_write
 
 SUMMARY_KEYS = (
@@ -35,6 +36,7 @@ SUMMARY_KEYS = (
     "seed_steps_per_second",
     "config",
     "versions",
+    "provenance",
 )
 
 
@@ -113,6 +115,7 @@ def dataset(
         ds["greedy_test_returns"].attrs.update(long_name=GREEDY_TEST_NAME, units="1")
     if evaluation is not None:
         _add_evaluation(ds, evaluation, env, dt)
+    attrs = {**provenance_attrs(), **attrs}
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in attrs.items()})
     return ds
 
@@ -152,20 +155,22 @@ def _none_if_nan(values) -> list:
     return [None if not np.isfinite(v) else float(v) for v in np.atleast_1d(values)]
 
 
-def versions() -> dict[str, str]:
-    import jax
-    import jaxlib
+def versions() -> dict[str, str | None]:
+    """The versions a result records (``provenance.versions``)."""
+    return provenance.versions()
 
-    from vgbp_jax import __version__
 
-    return {
-        "vgbp_jax": __version__,
-        "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
-        "numpy": np.__version__,
-        "xarray": xr.__version__,
-        "python": platform.python_version(),
-    }
+def provenance_record(cfg: dict[str, Any], n_seeds: int) -> dict[str, Any]:
+    """What made a run's rows: its identity (precision, source hash, versions) and the seed
+    index of each row, in row order."""
+    seeds = list(range(cfg["seed"], cfg["seed"] + n_seeds))
+    return {**provenance.identity(), "seed_indices": seeds}
+
+
+def provenance_attrs() -> dict[str, str]:
+    """The identity as attributes of a results.nc (netCDF attributes are text or numbers)."""
+    ident = provenance.identity()
+    return {**ident, "versions": json.dumps(ident["versions"], sort_keys=True)}
 
 
 def summarize(
@@ -212,6 +217,7 @@ def summarize(
         "seed_steps_per_second": float(n_seeds * n_trials * steps / run_seconds),
         "config": cfg,
         "versions": versions(),
+        "provenance": provenance_record(cfg, n_seeds),
         "terminal_fraction": terminal_fraction(terminated),
         **({} if greedy_returns is None else greedy_summary(greedy_returns, cfg["env.name"])),
     }
@@ -251,8 +257,41 @@ def write_summary(path: Path, summary: dict[str, Any]) -> None:
 
 
 def write_dataset(path: Path, ds: xr.Dataset) -> None:
-    """NetCDF-3 through SciPy: readable by ``xarray.open_dataset`` with no HDF5 stack."""
+    """NetCDF-3 through SciPy: readable by ``xarray.open_dataset`` with no HDF5 stack. Its
+    attribute ``data_sha256`` is the checksum of its data (``data_checksum``): NetCDF-3 has none
+    of its own, and a changed byte in the numbers would otherwise read as another number."""
+    ds = ds.assign_attrs(data_sha256=data_checksum(ds))
     atomic_write(path, lambda p: ds.to_netcdf(p, engine="scipy"))
+
+
+def data_checksum(ds: xr.Dataset) -> str:
+    """SHA-256 of every data variable and coordinate of ``ds``: names, shapes and values."""
+    digest = hashlib.sha256()
+    for name in sorted(map(str, ds.variables)):
+        values = np.asarray(ds[name].values)
+        if values.dtype.kind in "USO":  # text, however the reader typed it
+            values = np.char.encode(values.astype(str), "utf-8")
+        digest.update(f"{name}{values.shape}{values.dtype.kind}".encode())
+        digest.update(np.ascontiguousarray(values).tobytes())
+    return digest.hexdigest()
+
+
+class DamagedResults(ValueError):
+    """A results.nc that cannot be read, or whose data do not match their checksum."""
+
+
+def open_checked(path: Path) -> xr.Dataset:
+    """A results.nc, loaded into memory and checked against its ``data_sha256``;
+    ``DamagedResults`` (one line) if it is damaged."""
+    try:
+        with xr.open_dataset(path) as f:
+            ds = f.load()
+    except Exception as exc:  # a damaged netCDF file raises any of several errors
+        raise DamagedResults(f"{path} is damaged ({type(exc).__name__}: {exc})") from None
+    recorded = ds.attrs.get("data_sha256")
+    if recorded is not None and recorded != data_checksum(ds):
+        raise DamagedResults(f"{path} is damaged: its data do not match their recorded checksum")
+    return ds
 
 
 def load_summary(run_dir: Path) -> dict[str, Any]:
@@ -260,5 +299,5 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
 
 
 def open_results(run_dir: Path) -> xr.Dataset:
-    """The saved (seed, trial) returns of a run directory."""
-    return xr.open_dataset(Path(run_dir) / "results.nc")
+    """The saved (seed, trial) returns of a run directory, checked (``open_checked``)."""
+    return open_checked(Path(run_dir) / "results.nc")

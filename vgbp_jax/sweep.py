@@ -30,10 +30,10 @@ program is padded to the same number of runs, so a program is compiled once.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import itertools
 import json
+import math
 import time
 import tomllib
 from collections.abc import Callable
@@ -44,7 +44,7 @@ import jax
 import numpy as np
 import xarray as xr
 
-from vgbp_jax import config, experiment, files, results
+from vgbp_jax import config, experiment, files, provenance, results
 from vgbp_jax.config import ConfigError
 
 SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
@@ -89,11 +89,7 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
     spec = table.get("sweep")
     if not isinstance(spec, dict):
         raise ConfigError(f"{path.stem}: not a sweep (no [sweep] table); use vgbp run for it")
-    unknown = set(spec) - SWEEP_KEYS
-    if unknown:
-        raise ConfigError(f"sweep: unknown key {sorted(unknown)[0]!r}")
-    if "experiment" not in spec:
-        raise ConfigError("sweep.experiment: the base experiment is missing")
+    _check_spec(spec)
     if "points" in spec:
         listed = spec["points"]
         if (
@@ -131,20 +127,60 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
     for i, overrides in enumerate(combos):
         settings = {k: v for k, v in overrides.items() if k != "experiment"}
         base = overrides.get("experiment", spec["experiment"])
+        where = ", ".join(f"{k}={v}" for k, v in overrides.items())
         try:
+            if not isinstance(base, str):
+                raise ConfigError(f"experiment: expected a name, got {base!r}")
             cfg = config.load(base, {**fixed, **settings})
         except ConfigError as exc:
-            where = ", ".join(f"{k}={v}" for k, v in overrides.items())
             raise ConfigError(f"sweep point {i} ({where}): {exc}") from None
         points.append(Point(i, overrides, {**cfg, "experiment": f"{path.stem}/{i:04d}"}))
+    _check_distinct(points)
     if len({(p.cfg["seeds"], p.cfg["trials"], p.cfg["seed"]) for p in points}) > 1:
         raise ConfigError("sweep: every point must have the same seeds and trials")
     budget = float(memory_gb or spec.get("memory_gb", experiment.DEFAULT_MEMORY_GB))
-    if not budget > 0:
-        raise ConfigError(f"sweep.memory_gb: must be positive, got {budget}")
     return Sweep(
         path.stem, spec["experiment"], axes, mode, points, budget, spec.get("title", path.stem)
     )
+
+
+SPEC_TYPES = {  # the sweep keys whose values config.load does not check, and their types
+    "experiment": (str, "the name of an experiment"),
+    "mode": (str, "one of product, zip"),
+    "title": (str, "a text"),
+    "set": (dict, "a table of settings"),
+}
+
+
+def _check_spec(spec: dict[str, Any]) -> None:
+    """The keys of the [sweep] table and the types of the values that are not settings."""
+    unknown = set(spec) - SWEEP_KEYS
+    if unknown:
+        raise ConfigError(f"sweep: unknown key {sorted(unknown)[0]!r}")
+    if "experiment" not in spec:
+        raise ConfigError("sweep.experiment: the base experiment is missing")
+    for key, (kind, what) in SPEC_TYPES.items():
+        if key in spec and not isinstance(spec[key], kind):
+            raise ConfigError(f"sweep.{key}: expected {what}, got {spec[key]!r}")
+    if "memory_gb" in spec:
+        value = spec["memory_gb"]
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or not math.isfinite(value) or not value > 0:
+            raise ConfigError(f"sweep.memory_gb: expected a positive number, got {value!r}")
+
+
+def _check_distinct(points: list[Point]) -> None:
+    """No two points with the same configuration: they would be one result twice."""
+    seen: dict[str, int] = {}
+    for p in points:
+        key = _canonical({k: v for k, v in p.cfg.items() if k != "experiment"})
+        if key in seen:
+            raise ConfigError(f"sweep point {p.index} repeats point {seen[key]}")
+        seen[key] = p.index
+
+
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
 
 
 def programs(sweep: Sweep) -> list[list[Point]]:
@@ -174,12 +210,173 @@ class SweepResult:
         return float(np.sum(self.steps * runs) / max(self.run_seconds, 1e-9))
 
 
-def _save_chunk(path: Path, **arrays) -> None:
-    np.savez(path, **arrays)
+@dataclasses.dataclass
+class Group:
+    """The points of one compiled program and how its runs go in chunks."""
+
+    index: int
+    points: list[Point]
+    prog: experiment.Program
+    size: int  # runs per chunk (every chunk padded to it: one shape, one compilation)
+    devices: int
+
+    @property
+    def runs_per_device(self) -> int | None:
+        """Runs computed together on a device, where the numbers depend on it (no micro-batch):
+        then a chunk may be reused only by a layout with the same number; None where they
+        do not (with micro-batches a run's numbers are bitwise the same in any chunk)."""
+        if self.points[0].cfg.get("micro_batch", 0):
+            return None
+        return self.size // self.devices
 
 
-def _chunk_path(out: Path, group: int, chunk: int) -> Path:
-    return out / "chunks" / f"program{group:02d}-chunk{chunk:04d}.npz"
+CHUNK_FORMAT = 2  # chunks of format 1 recorded neither their runs nor what made them
+
+
+def _numbers_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The settings a run's numbers depend on: all but the devices (see ``Group``), as JSON."""
+    return json.loads(_canonical({k: v for k, v in cfg.items() if k != "devices"}))
+
+
+def chunk_identity(group: Group, points: list[int]) -> dict[str, Any]:
+    """What a chunk of ``group``'s runs of ``points`` records, and a resumed one must match."""
+    configs = {str(i): _numbers_config(p.cfg) for p in group.points if (i := p.index) in points}
+    return {
+        "format": CHUNK_FORMAT,
+        **provenance.identity(),
+        "runs_per_device": group.runs_per_device,
+        "configs": configs,
+    }
+
+
+@dataclasses.dataclass
+class Chunk:
+    """A chunk file's runs: row j is run (``point[j]``, ``seed[j]``)."""
+
+    path: Path
+    point: np.ndarray
+    seed: np.ndarray
+    returns: np.ndarray
+    terminated: np.ndarray
+    greedy: np.ndarray | None
+    run_seconds: float
+    identity: dict[str, Any]
+
+
+class DamagedChunk(ValueError):
+    pass
+
+
+def save_chunk(path: Path, chunk: Chunk) -> None:
+    extra = {} if chunk.greedy is None else {"greedy": chunk.greedy}
+    arrays = dict(point=chunk.point, seed=chunk.seed, returns=chunk.returns)
+    arrays.update(terminated=chunk.terminated, run_seconds=chunk.run_seconds)
+    ident = np.asarray(json.dumps(chunk.identity, sort_keys=True))
+    files.atomic_write(path, lambda f: np.savez(f, identity=ident, **arrays, **extra))
+
+
+def read_chunk(path: Path, trials: int) -> Chunk:
+    """A chunk file, checked whole (the zip's CRC of every array, the shapes of its rows);
+    ``DamagedChunk`` if it cannot be read as one."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}  # reads (and CRC-checks) every array
+        identity = json.loads(str(arrays["identity"])) if "identity" in arrays else {}
+        point, seed = (np.asarray(arrays.get(k, []), np.int64) for k in ("point", "seed"))
+        chunk = Chunk(
+            path,
+            point,
+            seed,
+            np.asarray(arrays["returns"], np.float64),
+            np.asarray(arrays["terminated"], bool),
+            np.asarray(arrays["greedy"], np.float64) if "greedy" in arrays else None,
+            float(arrays["run_seconds"]),
+            identity if isinstance(identity, dict) else {},
+        )
+    except Exception as exc:  # a damaged zip or array raises any of several errors
+        raise DamagedChunk(f"{path.name}: {type(exc).__name__}: {exc}") from None
+    rows = len(chunk.point) if "point" in arrays else len(chunk.returns)
+    shapes = [chunk.returns.shape, chunk.terminated.shape]
+    shapes += [] if chunk.greedy is None else [chunk.greedy.shape]
+    if any(shape != (rows, trials) for shape in shapes) or len(chunk.seed) != len(chunk.point):
+        raise DamagedChunk(f"{path.name}: its arrays do not have one row per run")
+    return chunk
+
+
+@dataclasses.dataclass
+class Resume:
+    """The runs an earlier invocation left in ``DIR/chunks`` that this one reuses."""
+
+    found: set[tuple[int, int]]  # the (point, seed) of every run they hold
+    chunks: list[Chunk]
+    damaged: list[tuple[Path, str]]  # the chunks left out as damaged (computed again), and why
+
+
+def _mismatch(chunk: Chunk, sweep: Sweep, groups: list[Group]) -> str | None:
+    """Why ``chunk`` cannot be reused by this command, or None if it can."""
+    ident = chunk.identity
+    if ident.get("format") != CHUNK_FORMAT:
+        return "an older vgbp that did not record which runs a chunk holds"
+    differs = provenance.differences(ident, provenance.identity())
+    if differs:
+        return ", ".join(differs)
+    group_of = {p.index: g for g in groups for p in g.points}
+    n_seeds, first = sweep.seeds, sweep.points[0].cfg["seed"]
+    for i in set(chunk.point.tolist()):
+        if i not in group_of:
+            return f"point {i}, which this sweep does not have"
+        recorded = (ident.get("configs") or {}).get(str(i))
+        if recorded != _numbers_config(sweep.points[i].cfg):
+            return f"another configuration of point {i}"
+        if group_of[i].runs_per_device not in (None, ident.get("runs_per_device")):
+            was, now = ident.get("runs_per_device"), group_of[i].runs_per_device
+            return f"{was} runs per device computed together (micro_batch = 0), now {now}"
+    if not ((chunk.seed >= first) & (chunk.seed < first + n_seeds)).all():
+        return "seeds this sweep does not have"
+    return None
+
+
+def scan(sweep: Sweep, groups: list[Group], out: Path) -> Resume:
+    """The chunks in ``out/chunks`` this command can reuse; damaged ones are left out (and
+    computed again). ConfigError if any was made by another configuration, precision or code:
+    one result must never mix them."""
+    trials = sweep.points[0].cfg["trials"]
+    resume = Resume(set(), [], [])
+    for path in sorted((out / "chunks").glob("*.npz")):
+        try:
+            chunk = read_chunk(path, trials)
+        except DamagedChunk as exc:
+            resume.damaged.append((path, str(exc)))
+            continue
+        why = _mismatch(chunk, sweep, groups)
+        if why is not None:
+            raise ConfigError(
+                f"{path}: computed with {why}; resume with the settings it was started with, "
+                "or pass --force to start over"
+            )
+        resume.chunks.append(chunk)
+        resume.found.update(zip(chunk.point.tolist(), chunk.seed.tolist(), strict=True))
+    return resume
+
+
+def layout(sweep: Sweep, on_trial: Callable[[int, int], None] | None = None) -> list[Group]:
+    """Each program's points, built program, chunk size and devices."""
+    groups = []
+    n_seeds = sweep.seeds
+    for g, pts in enumerate(programs(sweep)):
+        static = config.static_settings(pts[0].cfg)
+        devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
+        prog = experiment.build(static, on_trial, devices)
+        size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
+        size += (-size) % devices
+        groups.append(Group(g, pts, prog, size, devices))
+    return groups
+
+
+def _chunk_path(out: Path, group: int, point: np.ndarray, seed: np.ndarray) -> Path:
+    """Named by its runs: a chunk of other runs never takes the name of one already there."""
+    digest = hashlib.sha256(np.stack([point, seed]).astype(np.int64).tobytes()).hexdigest()
+    return out / "chunks" / f"program{group:02d}-{digest[:12]}.npz"
 
 
 def run(
@@ -189,8 +386,14 @@ def run(
     on_chunk: Callable[[int, int, bool], None] | None = None,
     plan: Callable[[int], None] | None = None,
     on_compiled: Callable[[], None] | None = None,
+    groups: list[Group] | None = None,
+    resume: Resume | None = None,
 ) -> SweepResult:
-    """Run every (point, seed) of ``sweep``, reusing the chunks already in ``out/chunks``.
+    """Run every (point, seed) of ``sweep``, reusing the runs of the chunks in ``out/chunks``
+    whose identity matches (``scan``; ``groups`` and ``resume`` if already made, as ``vgbp
+    sweep`` does to refuse a mismatch before writing anything). Runs are found by the
+    (point, seed) their chunk records, so a resume with another chunk size or device count
+    reuses them correctly.
 
     ``plan(total_trials)`` is called once with the number of chunk-trials of the work left (for a
     progress bar), ``on_trial(done, trials)`` as a chunk's trials progress, and
@@ -198,85 +401,88 @@ def run(
     ``on_compiled()`` after each program is compiled (or loaded), before it runs.
     """
     n_seeds, trials = sweep.seeds, sweep.points[0].cfg["trials"]
-    seeds = np.arange(sweep.points[0].cfg["seed"], sweep.points[0].cfg["seed"] + n_seeds)
+    first_seed = sweep.points[0].cfg["seed"]
+    seeds = np.arange(first_seed, first_seed + n_seeds)
     n_points = len(sweep.points)
     returns = np.full((n_points, n_seeds, trials), np.nan)
     terminated = np.zeros((n_points, n_seeds, trials), bool)
     greedy = np.full((n_points, n_seeds, trials), np.nan)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    groups = programs(sweep)
-    layout = []  # (group index, its points, its program, chunk size, chunk starts)
-    todo = 0
-    for g, pts in enumerate(groups):
-        static = config.static_settings(pts[0].cfg)
-        devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
-        prog = experiment.build(static, on_trial, devices)
-        size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
-        size += (-size) % devices
-        starts = list(range(0, len(pts) * n_seeds, size))
-        layout.append((g, pts, prog, size, starts))
-        todo += trials * sum(not _chunk_path(out, g, c).exists() for c in range(len(starts)))
+    groups = groups if groups is not None else layout(sweep, on_trial)
+    resume = resume if resume is not None else scan(sweep, groups, out)
+    for path, _ in resume.damaged:  # their runs are computed again below
+        path.unlink(missing_ok=True)
+    todo = []  # per group: the indices (in the group's run order) of the runs left to compute
+    for g in groups:
+        # run r of the group is (point r // n_seeds, seed r % n_seeds)
+        runs = itertools.product((p.index for p in g.points), seeds.tolist())
+        todo.append(np.array([r for r, run in enumerate(runs) if run not in resume.found], int))
     if plan is not None:
-        plan(todo)
+        plan(trials * sum(-(-len(t) // g.size) for g, t in zip(groups, todo, strict=True)))
+
+    def store(chunk: Chunk, rows) -> None:
+        p, s = chunk.point[rows], chunk.seed[rows] - first_seed
+        returns[p, s] = chunk.returns[rows]
+        terminated[p, s] = chunk.terminated[rows]
+        if chunk.greedy is not None:
+            greedy[p, s] = chunk.greedy[rows]
+
+    def report(computed_now: bool) -> None:
+        if on_chunk is not None:
+            done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
+            on_chunk(done_points, n_points, computed_now)
 
     compiled_programs, compile_s, run_s = 0, 0.0, 0.0
     point_seconds = np.zeros(n_points)
-    computed = reused = 0
-    for g, pts, prog, size, starts in layout:
-        # run r of the group is (point r // n_seeds, seed r % n_seeds)
-        point_of = np.repeat(np.arange(len(pts)), n_seeds)
-        seed_of = np.tile(seeds, len(pts))
-        hp_all = experiment.stack_hp([experiment.batch_hp(p.cfg, n_seeds) for p in pts])
-        compiled = None
+    computed = 0
+    for g, left in zip(groups, todo, strict=True):
+        members = {p.index for p in g.points}
         group_s = 0.0
-        for c, lo in enumerate(starts):
-            hi = min(lo + size, len(point_of))
-            path = _chunk_path(out, g, c)
-            computed_now = not path.exists()
-            if not computed_now:
-                with np.load(path) as f:
-                    r, t = f["returns"], f["terminated"]
-                    gr = f["greedy"] if "greedy" in f else None
-                    seconds = float(f["run_seconds"])
-                run_s += seconds  # the chunk's own compute time, from when it ran
-                group_s += seconds
-                reused += 1
-            else:
-                hp = jax.tree.map(lambda x: x[lo:hi], hp_all)  # noqa: B023
-                res, compiled_now = experiment.run_batch(
-                    prog,
-                    seed_of[lo:hi],
-                    hp,
-                    on_compiled=on_compiled if compiled is None else None,
-                    compiled=compiled,
-                    pad_to=size,
-                )
-                if compiled is None:
-                    compiled_programs += 1
-                    compile_s += res.compile_seconds
-                compiled = compiled_now
-                run_s += res.run_seconds
-                group_s += res.run_seconds
-                r, t, gr = res.returns, res.terminated, res.greedy_returns
-                extra = {} if gr is None else {"greedy": gr}
-                files.atomic_write(
-                    path,
-                    functools.partial(
-                        _save_chunk, returns=r, terminated=t, run_seconds=res.run_seconds, **extra
-                    ),
-                )
-                computed += 1
-            for j in range(hi - lo):
-                idx = pts[point_of[lo + j]].index
-                returns[idx, (lo + j) % n_seeds] = r[j]
-                terminated[idx, (lo + j) % n_seeds] = t[j]
-                if gr is not None:
-                    greedy[idx, (lo + j) % n_seeds] = gr[j]
-            done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
-            if on_chunk is not None:
-                on_chunk(done_points, n_points, computed_now)
-        for p in pts:
-            point_seconds[p.index] = group_s / len(pts)
+        for chunk in resume.chunks:
+            if not members.intersection(chunk.point.tolist()):
+                continue
+            store(chunk, slice(None))  # a run in two chunks has the same numbers in both
+            run_s += chunk.run_seconds  # the chunk's own compute time, from when it ran
+            group_s += chunk.run_seconds
+            report(False)
+        point_of = np.repeat(np.array([p.index for p in g.points]), n_seeds)
+        seed_of = np.tile(seeds, len(g.points))
+        hp_all = experiment.stack_hp([experiment.batch_hp(p.cfg, n_seeds) for p in g.points])
+        compiled = None
+        for lo in range(0, len(left), g.size):
+            rows = left[lo : lo + g.size]
+            hp = jax.tree.map(lambda x: x[rows], hp_all)  # noqa: B023
+            res, compiled_now = experiment.run_batch(
+                g.prog,
+                seed_of[rows],
+                hp,
+                on_compiled=on_compiled if compiled is None else None,
+                compiled=compiled,
+                pad_to=g.size,
+            )
+            if compiled is None:
+                compiled_programs += 1
+                compile_s += res.compile_seconds
+            compiled = compiled_now
+            run_s += res.run_seconds
+            group_s += res.run_seconds
+            point, seed = point_of[rows], seed_of[rows].astype(np.int64)
+            chunk = Chunk(
+                _chunk_path(out, g.index, point, seed),
+                point,
+                seed,
+                res.returns,
+                res.terminated,
+                res.greedy_returns,
+                res.run_seconds,
+                chunk_identity(g, set(point.tolist())),
+            )
+            save_chunk(chunk.path, chunk)
+            store(chunk, slice(None))
+            computed += 1
+            report(True)
+        for p in g.points:
+            point_seconds[p.index] = group_s / len(g.points)
     steps = np.array([p.cfg["env.steps"] for p in sweep.points])
     return SweepResult(
         returns,
@@ -287,7 +493,7 @@ def run(
         run_s,
         steps,
         computed,
-        reused,
+        len(resume.chunks),
         point_seconds,
     )
 
@@ -314,6 +520,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             greedy_returns=res.greedy[p.index] if p.cfg.get("greedy_test") else None,
         )
         summary["run_seconds_note"] = "its program's run time shared evenly over its points"
+        summary["provenance"]["point"] = p.index
         results.write_summary(d / "summary.json", summary)
         summaries.append(summary)
         entries.append(
@@ -321,6 +528,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
                 "index": p.index,
                 "overrides": p.overrides,
                 "summary": str((d / "summary.json").relative_to(out)),
+                "config": p.cfg,
                 "final_return_mean": summary["final_return_mean"],
                 "final_return_ci95": summary["final_return_ci95"],
                 "convergence_trial": summary["convergence_trial"],
@@ -357,6 +565,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
         "chunks_reused": res.reused_chunks,
         "digest": sweep.digest(),
         "versions": results.versions(),
+        "provenance": {**provenance.identity(), "seed_indices": seeds.tolist()},
     }
     files.atomic_write(out / "index.json", lambda f: f.write_text(json.dumps(index, indent=2)))
     return index
@@ -421,45 +630,59 @@ def dataset(sweep: Sweep, returns, terminated, seeds, greedy=None) -> xr.Dataset
     if greedy is not None and not np.isnan(greedy).all():
         ds["greedy_test_returns"] = (("point", "seed", "trial"), greedy)
         ds["greedy_test_returns"].attrs.update(long_name=results.GREEDY_TEST_NAME)
+    ds.attrs.update(results.provenance_attrs())
     ds.attrs.update(sweep=sweep.name, experiment=sweep.base, axes=json.dumps(list(sweep.axes)))
+    ds.attrs.update(configs=json.dumps([p.cfg for p in sweep.points], default=str))
     return ds
 
 
 def open_sweep(out: Path) -> xr.Dataset:
     """The sweep's results with one dimension per axis for a product grid (point for zip)."""
-    ds = xr.open_dataset(Path(out) / "results.nc")
+    ds = results.open_checked(Path(out) / "results.nc")
     axes = json.loads(ds.attrs["axes"])
     index = json.loads((Path(out) / "index.json").read_text())
-    if index["mode"] == "product":
+    if index["mode"] == "product" and len(axes) == 1:  # set_index makes no MultiIndex of one
+        ds = ds.swap_dims(point=axes[0]).drop_vars("point")
+    elif index["mode"] == "product":
         ds = ds.set_index(point=axes).unstack("point")
     return ds
 
 
 def check_out(out: Path, sweep: Sweep, force: bool) -> None:
-    """A folder may be resumed only by the same sweep; finished results need --force."""
-    marker = out / "sweep.json"
-    problem = files.out_folder_problem(out)
+    """A folder may be resumed only by the same sweep; finished results need --force, and a
+    run's folder is never used (``files.wrong_kind_problem``). Reads only: call it again holding
+    ``files.locked(out)``, where no other command can change the folder meanwhile."""
+    problem = files.out_folder_problem(out) or files.wrong_kind_problem(out, "sweep")
     if problem:
         raise ConfigError(problem)
+    if force or not out.is_dir():
+        return
+    marker = out / "sweep.json"
     if marker.exists():
-        previous = json.loads(marker.read_text())
-        if previous.get("digest") != sweep.digest() and not force:
+        previous = _read_marker(marker)
+        if previous.get("digest") != sweep.digest():
             raise ConfigError(f"{out} holds another sweep's results; pass --force to replace them")
-        if (out / "index.json").exists() and not force:
+        if (out / "index.json").exists():
             raise ConfigError(f"{out} already holds this sweep's results; pass --force to redo it")
-    elif out.is_dir() and any(out.iterdir()) and not force:
+    elif not files.is_empty(out):
         raise ConfigError(f"{out} is not empty; pass --force to use it")
 
 
-def prepare_out(out: Path, sweep: Sweep, force: bool) -> None:
-    import shutil
+def _read_marker(marker: Path) -> dict[str, Any]:
+    try:
+        previous = json.loads(marker.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        previous = None
+    if not isinstance(previous, dict):
+        raise ConfigError(f"{marker} is damaged; pass --force to start the sweep over")
+    return previous
 
-    marker = out / "sweep.json"
+
+def prepare_out(out: Path, sweep: Sweep, force: bool) -> None:
+    """With --force, start over: every file an earlier sweep wrote goes first. Then the marker
+    that names the sweep the folder's chunks belong to."""
     if force and out.is_dir():
-        same = marker.exists() and json.loads(marker.read_text()).get("digest") == sweep.digest()
-        if not same or (out / "index.json").exists():
-            shutil.rmtree(out / "chunks", ignore_errors=True)
-            (out / "index.json").unlink(missing_ok=True)
+        files.remove_outputs(out, files.SWEEP_OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
     spec = {"sweep": sweep.name, "digest": sweep.digest(), "started": time.time()}
-    files.atomic_write(marker, lambda f: f.write_text(json.dumps(spec)))
+    files.atomic_write(out / "sweep.json", lambda f: f.write_text(json.dumps(spec)))
