@@ -163,7 +163,8 @@ def versions() -> dict[str, str | None]:
 def provenance_record(cfg: dict[str, Any], n_seeds: int) -> dict[str, Any]:
     """What made a run's rows: its identity (precision, source hash, versions) and the seed
     index of each row, in row order."""
-    seeds = list(range(cfg["seed"], cfg["seed"] + n_seeds))
+    first = cfg.get("seed", 0)
+    seeds = list(range(first, first + n_seeds))
     return {**provenance.identity(), "seed_indices": seeds}
 
 

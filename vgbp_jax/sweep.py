@@ -22,9 +22,12 @@ vmapped run axis, and an axis over a traced setting (gamma, lambda, sigma, A0, .
 compilation at all. Programs run one after another.
 
 The run axis is cut into chunks that fit a memory budget (``memory_gb``); each chunk's results are
-written atomically under ``DIR/chunks`` as soon as it finishes, so an interrupted sweep rerun with
-the same ``--out`` computes only the missing chunks and ends with the same files. Every chunk of a
-program is padded to the same number of runs, so a program is compiled once.
+written atomically under ``DIR/chunks`` as soon as it finishes, with the (point, seed) of each of
+its rows and the identity of what made it (configuration, precision, versions, source hash). An
+interrupted sweep rerun with the same ``--out`` reuses the runs of the chunks whose identity
+matches, found by their recorded (point, seed), computes only the missing runs and ends with the
+same files; a chunk made otherwise is refused (docs/provenance.md). Every chunk of a program is
+padded to the same number of runs, so a program is compiled once.
 """
 
 from __future__ import annotations
@@ -642,7 +645,7 @@ def open_sweep(out: Path) -> xr.Dataset:
     axes = json.loads(ds.attrs["axes"])
     index = json.loads((Path(out) / "index.json").read_text())
     if index["mode"] == "product" and len(axes) == 1:  # set_index makes no MultiIndex of one
-        ds = ds.swap_dims(point=axes[0]).drop_vars("point")
+        ds = ds.swap_dims(point=axes[0]).drop_vars("point").transpose(..., axes[0])
     elif index["mode"] == "product":
         ds = ds.set_index(point=axes).unstack("point")
     return ds

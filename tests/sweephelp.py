@@ -1,0 +1,23 @@
+"""A tiny sweep for the tests of provenance and resume, and their one-line error check."""
+
+from __future__ import annotations
+
+TINY = """
+[sweep]
+experiment = "pendulum-vgbp-lstd"
+seeds = 2
+[sweep.set]
+trials = 4
+"model.memory" = 200
+"model.neighbours" = 10
+"critic.rbf.counts" = [10, 10]
+[sweep.axes]
+"critic.lambda" = [0.0, 0.5, 0.9]
+"""  # 3 points, 2 seeds, 4 trials: one program, seconds
+
+
+def one_error_line(err: str) -> str:
+    """The one line of a refused command (status 2), checked to be just that."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vgbp: error:"), err
+    return lines[0]
