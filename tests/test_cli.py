@@ -32,7 +32,9 @@ SUMMARY_KEYS = [
     "ci95_high",
     "final_return_mean",
     "final_return_ci95",
+    "passive_return",
     "convergence_trial",
+    "convergence_trial_strict",
     "convergence_interaction_seconds",
     "compile_seconds",
     "run_seconds",
@@ -188,6 +190,18 @@ def test_summary_json_has_every_design_key(finished_run):
     assert len(summary["final_return_ci95"]) == 2
     conv = summary["convergence_trial"]
     assert conv is None or (isinstance(conv, int) and 1 <= conv <= 3)
+    # R₀: hanging still for 100 steps, 100 * 5 pi^2; the criterion's trial from its definition
+    assert summary["passive_return"] == pytest.approx(-500 * np.pi**2, rel=1e-6)
+    final, passive = summary["final_return_mean"], summary["passive_return"]
+    if final > passive:
+        moving = [np.mean(mean[max(0, k - 4) : k + 1]) for k in range(3)]
+        band = final - 0.1 * (final - passive)
+        staying = [k + 1 for k in range(3) if all(m >= band for m in moving[k:])]
+        assert conv == (staying[0] if staying else None)
+    else:
+        assert conv is None
+    strict = summary["convergence_trial_strict"]
+    assert strict is None or (isinstance(strict, int) and 1 <= strict <= 3)
     if conv is None:
         assert summary["convergence_interaction_seconds"] is None
     else:

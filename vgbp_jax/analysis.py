@@ -217,6 +217,7 @@ def measures(summary: dict[str, Any], ds=None) -> dict[str, Any]:
         "trials": summary["trials"],
         "convergence trial": conv,
         "convergence [min]": None if conv_s is None else conv_s / 60.0,
+        "strict convergence trial": summary.get("convergence_trial_strict"),
         "final return": summary["final_return_mean"],
         "final 95% CI low": lo,
         "final 95% CI high": hi,

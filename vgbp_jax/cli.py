@@ -306,6 +306,9 @@ def cmd_run(args) -> int:
 
     from vgbp_jax import experiment
 
+    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
+    # the main thread loads or compiles the run's programs.
+    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     trials = cfg["trials"]
     bar = None
     # The writers' imports (xarray with pandas, matplotlib: 0.6-1.2 s) are not needed before the
@@ -373,6 +376,7 @@ def cmd_run(args) -> int:
         compile_seconds=res.compile_seconds,
         run_seconds=res.run_seconds,
         steps=steps,
+        passive_return=passive.result()[0],
         terminated=res.terminated,
         greedy_returns=res.greedy_returns,
     )
@@ -399,7 +403,10 @@ def cmd_run(args) -> int:
         png = curve.result()
     files.atomic_write(out / "learning_curve.png", lambda p: p.write_bytes(png))
     results.write_summary(out / "summary.json", summary)  # last: its presence marks a whole run
-    conv = summary["convergence_trial"]
+    conv, strict = summary["convergence_trial"], summary["convergence_trial_strict"]
+    minutes = (
+        "" if conv is None else f" ({summary['convergence_interaction_seconds'] / 60:.2f} min)"
+    )
     lo, hi = summary["final_return_ci95"] if summary["seeds"] > 1 else (None, None)
     ci = f" (95% CI {lo:.0f} .. {hi:.0f})" if lo is not None else ""
     terminal = (
@@ -408,8 +415,9 @@ def cmd_run(args) -> int:
     print(
         f"{cfg['experiment']}: {summary['seeds']} seeds x {trials} trials; "
         f"final return {summary['final_return_mean']:.1f}{ci}; {terminal}"
-        f"convergence trial {conv}; compile {res.compile_seconds:.1f} s, run "
-        f"{res.run_seconds:.1f} s, {summary['seed_steps_per_second']:,.0f} seed-steps/s; "
+        f"convergence trial {conv}{minutes}, strict {strict}; "
+        f"compile {res.compile_seconds:.1f} s, run {res.run_seconds:.1f} s, "
+        f"{summary['seed_steps_per_second']:,.0f} seed-steps/s; "
         f"wrote {out}"
     )
     return 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -742,3 +743,49 @@ def run_batch(
     hp = jax.tree.map(lambda x: np.asarray(x)[:n], hp)
     result = RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog, greedy)
     return result, compiled
+
+
+class _ZeroAction(NamedTuple):
+    """A stand-in agent whose greedy action is zero, for ``passive_returns``."""
+
+    action_dim: int
+
+    def greedy(self, agent_state, obs, hp):
+        del agent_state, hp
+        return jnp.zeros(self.action_dim, obs.dtype)
+
+
+def passive_returns(cfgs: list[dict[str, Any]]) -> list[float]:
+    """Each configuration's passive return R₀: the return (the sum of eq. (41)'s rewards) of the
+    zero action held for a whole trial, averaged over the environment's start states, computed
+    with the environment and precision the run uses. It is the level a learner starts from, and
+    the convergence criterion measures the way from it to the final level
+    (``results.convergence_trial``): -4934.8 on the pendulum (hanging still, 100 · 5π²), -50000 on
+    the manipulator. Configurations of one environment and trial length share one program, their
+    environment parameters (traced settings: a sweep may vary the reward) stacked along a vmapped
+    axis."""
+    groups: dict[tuple, list[int]] = {}
+    for i, cfg in enumerate(cfgs):
+        groups.setdefault((cfg["env.name"], cfg["env.steps"]), []).append(i)
+    out = [0.0] * len(cfgs)
+    for (name, steps), members in groups.items():
+        params = [config.env_params(cfgs[i]) for i in members]
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *params)
+        for i, value in zip(
+            members, np.asarray(_passive_program(name, steps)(stacked)), strict=True
+        ):
+            out[i] = float(value)
+    return out
+
+
+@functools.cache
+def _passive_program(name: str, steps: int) -> Callable:
+    env, _ = envs.make(name)
+    rollout = make_rollout(env, _ZeroAction(env.action_dim), steps)
+    starts = jnp.arange(getattr(env, "start_states", 1))
+
+    def passive(env_p):
+        rewards = jax.vmap(lambda s: rollout(None, {"env": env_p}, s)[2])(starts)
+        return jnp.mean(jnp.sum(rewards, axis=-1))
+
+    return jax.jit(jax.vmap(passive))

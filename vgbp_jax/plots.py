@@ -11,9 +11,9 @@ from typing import IO, Any
 import matplotlib.pyplot as plt
 import numpy as np
 
-# Reference returns (REFERENCE.md): the optimum of the pendulum with continuous actions and the
-# reward on the state the step starts from, and the return of applying no voltage at all.
-REFERENCE_LINES = {"pendulum": {"optimum (about -749)": -749.0, "zero action": -4934.8}}
+# The optimum of the pendulum with continuous actions and the reward on the state the step starts
+# from (a fine-grid value iteration with the exact model: docs/paper-comparison.md).
+OPTIMUM = {"pendulum": -749.0}
 
 
 def learning_curve(summary: dict[str, Any], path: Path | IO[bytes] | None = None) -> plt.Figure:
@@ -47,10 +47,12 @@ def learning_curve(summary: dict[str, Any], path: Path | IO[bytes] | None = None
         ax.plot(
             trials, greedy, color="tab:green", lw=1, label="mean, greedy policy after the trial"
         )
-    _reference_lines(ax, summary["env"])
+    _reference_lines(ax, [summary])
     conv = summary.get("convergence_trial")
     if conv is not None:
-        ax.axvline(conv, color="tab:red", ls="--", lw=1, label=f"convergence (trial {conv})")
+        ax.axvline(
+            conv, color="tab:red", ls="--", lw=1, label=f"converged: {convergence_label(summary)}"
+        )
     bottom, top = ax.get_ylim()
     ax.set_ylim(bottom, max(top, -400.0))  # room for the optimum's label
     ax.set_xlabel("trials")
@@ -67,9 +69,23 @@ def learning_curve(summary: dict[str, Any], path: Path | IO[bytes] | None = None
     return _save(fig, path)
 
 
-def _reference_lines(ax: plt.Axes, env: str) -> None:
-    """The optimum and the zero-action return of REFERENCE.md, as dotted lines."""
-    for label, value in REFERENCE_LINES.get(env, {}).items():
+def convergence_label(summary: dict[str, Any]) -> str:
+    """The convergence trial with the interaction time it means, as the paper gives it:
+    "trial 27 (1.4 min)"."""
+    minutes = summary["convergence_trial"] * summary["trial_seconds"] / 60.0
+    return f"trial {summary['convergence_trial']} ({minutes:.1f} min)"
+
+
+def _reference_lines(ax: plt.Axes, summaries: list[dict[str, Any]]) -> None:
+    """The system's optimum where it is known and the passive return R₀ (the zero action held a
+    whole trial) of the first summary, as dotted lines."""
+    summary = summaries[0]
+    lines = {}
+    if summary["env"] in OPTIMUM:
+        lines[f"optimum (about {OPTIMUM[summary['env']]:.0f})"] = OPTIMUM[summary["env"]]
+    if summary.get("passive_return") is not None:  # summaries written before it was recorded
+        lines["zero action"] = summary["passive_return"]
+    for label, value in lines.items():
         ax.axhline(value, color="0.4", ls=":", lw=1)
         ax.annotate(
             label, (1, value), xytext=(4, 3), textcoords="offset points", fontsize=8, color="0.3"
@@ -98,13 +114,13 @@ def comparison(summaries: list[dict[str, Any]], path: Path | None = None) -> plt
         trials = np.arange(1, len(mean) + 1)
         lo, hi = _band(summary["ci95_low"]), _band(summary["ci95_high"])
         ax.fill_between(trials, lo, hi, color=colour, alpha=0.25, lw=0)
-        conv = summary.get("convergence_trial")
         label = f"{summary['algorithm']} ({summary['seeds']} seeds"
-        label += f", converged at trial {conv})" if conv is not None else ")"
+        if summary.get("convergence_trial") is not None:
+            label += f", converged at {convergence_label(summary)}"
+        label += ")"
         ax.plot(trials, mean, color=colour, lw=1.4, label=label)
-    envs = {s["env"] for s in summaries}
-    if len(envs) == 1:
-        _reference_lines(ax, envs.pop())
+    if len({(s["env"], s.get("passive_return")) for s in summaries}) == 1:
+        _reference_lines(ax, summaries[:1])
     ax.set_xlabel("trials")
     ax.set_ylabel("sum of rewards per trial")
     ax.set_xlim(1, max(2, max(len(s["returns_mean"]) for s in summaries)))

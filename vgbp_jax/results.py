@@ -1,4 +1,4 @@
-"""Labelled results, summary statistics and ``summary.json`` (the schema of DESIGN.md)."""
+"""Labelled results, summary statistics and ``summary.json`` (its keys: docs/results.md)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ SUMMARY_KEYS = (
     "ci95_high",
     "final_return_mean",
     "final_return_ci95",
+    "passive_return",
     "convergence_trial",
+    "convergence_trial_strict",
     "convergence_interaction_seconds",
     "compile_seconds",
     "run_seconds",
@@ -53,29 +55,55 @@ def mean_ci95(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray, np.
     return mean, mean - half, mean + half
 
 
+CONVERGENCE_WINDOW = 5  # trials in the moving average of the convergence criteria
+CONVERGENCE_SHARE = 0.10  # how far below the final level, as a share of its gain over R₀
+
+
 def final_window(n_trials: int) -> int:
     """The number of trials in 'the last 10%' (at least one), rounding halves up (25 -> 3)."""
     return max(1, int(0.1 * n_trials + 0.5))
 
 
-def convergence_trial(returns_mean: np.ndarray, final: float, window: int = 5) -> int | None:
-    """DESIGN.md's convergence: the first trial k (1-based) such that the 5-trial moving average of
-    the mean return, from k on, never drops below final - 0.05 |final|.
-
-    The moving average at trial k is the trailing mean of trials k-4 .. k (fewer at the start), so
-    the reported trial is one the learner has actually reached, not one that depends on the future.
-    """
-    r = np.asarray(returns_mean, float)
+def trailing_mean(values: np.ndarray, window: int = CONVERGENCE_WINDOW) -> np.ndarray:
+    """The trailing ``window``-trial moving average: at trial k the mean of trials k-4 .. k
+    (fewer at the start), so a trial's average depends on trials reached by then, never on
+    later ones."""
+    r = np.asarray(values, float)
     csum = np.concatenate([[0.0], np.cumsum(r)])
     idx = np.arange(1, len(r) + 1)
     lo = np.maximum(idx - window, 0)
-    moving = (csum[idx] - csum[lo]) / (idx - lo)
-    threshold = final - 0.05 * abs(final)
-    below = np.nonzero(moving < threshold)[0]
+    return (csum[idx] - csum[lo]) / (idx - lo)
+
+
+def first_trial_staying_above(moving: np.ndarray, threshold: float) -> int | None:
+    """The first trial k (1-based) from which ``moving`` stays at or above ``threshold``; None
+    if its last value is below it."""
+    below = np.nonzero(~(moving >= threshold))[0]  # NaN counts as below
     if len(below) == 0:
         return 1
-    k = int(below[-1]) + 2  # first trial after the last one below the threshold
-    return k if k <= len(r) else None
+    k = int(below[-1]) + 2  # the trial after the last one below
+    return k if k <= len(moving) else None
+
+
+def convergence_trial(
+    returns_mean: np.ndarray, final: float, passive: float, share: float = CONVERGENCE_SHARE
+) -> int | None:
+    """When the learning curve has reached its final level, as a reader of the paper's plots
+    sees it (docs/convergence.md): the first trial k from which the trailing 5-trial average of
+    the mean return stays at or above ``final - share * (final - passive)``, 10% of the way back
+    from the final level to the passive return R₀ (the zero action held a whole trial). None
+    when the final level is no better than R₀: nothing was learned."""
+    if not final > passive:
+        return None
+    return first_trial_staying_above(trailing_mean(returns_mean), final - share * (final - passive))
+
+
+def convergence_trial_strict(returns_mean: np.ndarray, final: float) -> int | None:
+    """The stricter criterion: the first trial k from which the trailing 5-trial average stays
+    at or above ``final - 0.05 |final|``. Its band (±55 at a final level of -1100) is far
+    narrower than the spread of single seeds, so it mostly measures when the last failed
+    seed-trials stop, rather than when the curve levels off."""
+    return first_trial_staying_above(trailing_mean(returns_mean), final - 0.05 * abs(final))
 
 
 GREEDY_TEST_NAME = "return of the greedy policy after the trial (no exploration)"
@@ -176,11 +204,12 @@ def summarize(
     compile_seconds: float,
     run_seconds: float,
     steps: int,
+    passive_return: float,
     terminated: np.ndarray | None = None,
     greedy_returns: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Every key of DESIGN.md's ``summary.json``, and ``terminal_fraction``: the fraction of the
-    trials in the last 20% that ended early in a terminal state (0 for the pendulum); with
+    """Every key of ``summary.json`` (``SUMMARY_KEYS``), and ``terminal_fraction``: the fraction
+    of the trials in the last 20% that ended early in a terminal state (0 for the pendulum); with
     ``greedy_returns`` (seed, trial; ``greedy_test``) also ``greedy_test_mean`` and
     ``greedy_test_fail_fraction`` per trial (``greedy_summary``)."""
     returns = np.asarray(returns, float)
@@ -190,7 +219,7 @@ def summarize(
     final_per_seed = returns[:, -w:].mean(axis=1)
     _final_mean, final_lo, final_hi = mean_ci95(final_per_seed[:, None], axis=0)
     final = float(mean[-w:].mean())
-    conv = convergence_trial(mean, final)
+    conv = convergence_trial(mean, final, passive_return)
     return {
         "experiment": cfg["experiment"],
         "env": cfg["env.name"],
@@ -205,7 +234,9 @@ def summarize(
         "ci95_high": _none_if_nan(hi),
         "final_return_mean": final,
         "final_return_ci95": _none_if_nan(np.concatenate([final_lo, final_hi])),
+        "passive_return": float(passive_return),
         "convergence_trial": conv,
+        "convergence_trial_strict": convergence_trial_strict(mean, final),
         "convergence_interaction_seconds": None if conv is None else conv * float(trial_seconds),
         "compile_seconds": float(compile_seconds),
         "run_seconds": float(run_seconds),

@@ -299,6 +299,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
     n_seeds = res.returns.shape[1]
     seeds = np.arange(sweep.points[0].cfg["seed"], sweep.points[0].cfg["seed"] + n_seeds)
     entries, summaries = [], []
+    passive = experiment.passive_returns([p.cfg for p in sweep.points])
     for p in sweep.points:
         d = out / "points" / f"{p.index:04d}"
         d.mkdir(parents=True, exist_ok=True)
@@ -310,6 +311,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             compile_seconds=res.compile_seconds,
             run_seconds=max(float(res.point_seconds[p.index]), 1e-9),
             steps=steps,
+            passive_return=passive[p.index],
             terminated=res.terminated[p.index],
             greedy_returns=res.greedy[p.index] if p.cfg.get("greedy_test") else None,
         )
@@ -323,7 +325,9 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
                 "summary": str((d / "summary.json").relative_to(out)),
                 "final_return_mean": summary["final_return_mean"],
                 "final_return_ci95": summary["final_return_ci95"],
+                "passive_return": summary["passive_return"],
                 "convergence_trial": summary["convergence_trial"],
+                "convergence_trial_strict": summary["convergence_trial_strict"],
                 "seed_steps_per_second": summary["seed_steps_per_second"],
             }
         )
@@ -367,20 +371,21 @@ def label(overrides: dict[str, Any]) -> str:
 
 
 def write_table(sweep: Sweep, entries: list[dict], out: Path) -> None:
-    """``table.md`` and ``table.csv``: each point's settings, convergence trial, final return with
-    its 95% CI and seed-steps per second."""
+    """``table.md`` and ``table.csv``: each point's settings, convergence trials (the criterion
+    and the strict one), final return with its 95% CI and seed-steps per second."""
     import csv
     import io
 
     keys = list(sweep.axes)
-    head = [*keys, "convergence_trial", "final_return", "ci95_low", "ci95_high", "seed_steps_per_s"]
+    convergence = ["convergence_trial", "convergence_trial_strict"]
+    head = [*keys, *convergence, "final_return", "ci95_low", "ci95_high", "seed_steps_per_s"]
     rows = []
     for e in entries:
         lo, hi = e["final_return_ci95"]
         rows.append(
             [
                 *(e["overrides"].get(k, "") for k in keys),
-                "" if e["convergence_trial"] is None else e["convergence_trial"],
+                *("" if e[c] is None else e[c] for c in convergence),
                 f"{e['final_return_mean']:.1f}",
                 "" if lo is None else f"{lo:.1f}",
                 "" if hi is None else f"{hi:.1f}",
