@@ -83,4 +83,4 @@ def test_paper_scale_vgbp_lstd_run():
     mean = res.returns.mean(axis=0)
     assert mean[0] <= -3000
     assert mean[-20:].mean() >= -1200
-    assert res.returns.max() < -749  # never better than the optimum (REFERENCE.md)
+    assert res.returns.max() < -749  # never better than the optimum (docs/paper-gaps.md)

@@ -17,7 +17,7 @@ from vgbp_jax import cli
 NAME = "pendulum-vgbp-lstd"
 TINY = ["--set", "model.memory=200", "--set", "model.neighbours=10"]
 
-# DESIGN.md, "summary.json keys"
+# the keys of summary.json (docs/results.md)
 SUMMARY_KEYS = [
     "experiment",
     "env",

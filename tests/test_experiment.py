@@ -140,7 +140,7 @@ def test_progress_chunks_divide_the_trials_into_about_twenty(trials, chunk):
 
 
 def test_a_seed_gives_the_same_numbers_alone_in_a_batch_and_on_two_devices():
-    """DESIGN.md: the same seed gives the same numbers alone, in a batch of 20 or on several
+    """The same seed gives the same numbers alone, in a batch of 20 or on several
     devices. Bitwise, thanks to the fixed micro-batch (experiment.build)."""
     base = {**TINY, "trials": 10}
     alone = experiment.run(config.load("pendulum-vgbp-lstd", {**base, "seeds": 1, "seed": 3}))
@@ -173,7 +173,7 @@ def test_vgbp_lstd_learns_a_swing_up():
     assert mean[0] < -3000
     assert mean[-5:].mean() > mean[0] + 1000
     assert mean[-5:].mean() > -2500
-    # never better than the optimum of the task (about -749, REFERENCE.md): that would be a bug in
+    # never better than the optimum of the task (about -749, docs/paper-gaps.md): that would be a bug in
     # the simulator or in the bookkeeping of the returns
     assert r.max() < -740
 

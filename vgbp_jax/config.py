@@ -467,7 +467,7 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
         raise ConfigError("action.grid_points: the grid over every action dimension exceeds 10000")
     if cfg["devices"] > 1 and cfg.get("critic.solver") == "solve":
         # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
-        # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
+        # per-trial solve concurrently (docs/paper-gaps.md; reproduced here). The Woodbury solver's
         # 20 x 20 systems run fine.
         raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
 

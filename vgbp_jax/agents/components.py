@@ -268,7 +268,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     delta = r + gamma V(s_{k+1}) - V(s_k) (eq. (15)); replacing traces over the samples, e <-
     gamma lambda e, then e_i = 1 for the K neighbours of s_k (eq. (16), with dV(s_k)/dV_i taken
     as 1 for each neighbour, as in [6]); the stored values move along delta e with the learning rate
-    (eq. (17)); and the visit adds the sample (s_k | V(s_k) + delta) with trace 1 (REFERENCE.md).
+    (eq. (17)); and the visit adds the sample (s_k | V(s_k) + delta) with trace 1 (docs/paper-gaps.md).
     An empty memory predicts 0: the same optimistic start as LSTD's b_0 = 0, since all rewards are
     negative. Traces restart each trial.
     """

@@ -9,7 +9,7 @@ the policy pi(s) (eq. (22)). Per step, after the critic's update, the policy gra
 
 moves the stored actions of the K nearest actor samples to s_k by alpha_a times
 g = dV/ds beta^P_a (eq. (18), with d pi / d a_i taken as 1 for each neighbour as in [6]), clipped
-to the action bounds, and the visit adds the sample (s_k | sat(pi(s_k) + alpha_a g)) (REFERENCE.md).
+to the action bounds, and the visit adds the sample (s_k | sat(pi(s_k) + alpha_a g)) (docs/paper-gaps.md).
 The actor has no eligibility trace (Table II: lambda = 0). Exploration is VGBP's, eq. (31).
 
 Choices the paper leaves open: dV/ds is the critic's slope at the observed next state, and

@@ -92,7 +92,7 @@ def update(state: LSTDState, e, d, eb, solver: str) -> LSTDState:
 
 # Keep this small: besides the cost, LAPACK factorisations of about 50 x 50 and more, run by two
 # XLA:CPU host devices at once, hang (measured: chunks of 50 and 100 hang on two devices, 20 does
-# not; the per-trial 400 x 400 solve of the "solve" solver hangs too, see REFERENCE.md).
+# not; the per-trial 400 x 400 solve of the "solve" solver hangs too, see docs/paper-gaps.md).
 WOODBURY_CHUNK = 20
 
 

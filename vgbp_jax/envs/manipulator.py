@@ -3,7 +3,7 @@
 State s = [psi1, psi1_dot, psi2, psi2_dot] (angles in rad, not wrapped: the operating range
 [-1.2, 1.2] rad per joint is far from +-pi), action a = [tau1, tau2], the joint torques in N m.
 The paper gives Table III and the task but not the equations of motion; this is the standard planar
-two-link arm without gravity (see REFERENCE.md, "The 2-DOF manipulator"):
+two-link arm without gravity (docs/paper-gaps.md, "The 2-DOF manipulator"):
 
     M(q) q_ddot + C(q, q_dot) q_dot + F(q_dot) = tau,
     M(q) = [[P1 + P2 + 2 P3 cos q2, P2 + P3 cos q2], [P2 + P3 cos q2, P2]],
