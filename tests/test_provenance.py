@@ -291,3 +291,27 @@ def test_precision_follows_jax():
     assert provenance.precision() == "float32"
     with jax.enable_x64(True):
         assert provenance.precision() == "float64"
+
+
+def test_a_signal_whose_exception_is_swallowed_still_leaves_in_one_line(tmp_path):
+    """A handler's exception raised inside a garbage-collector callback is printed as ignored
+    and lost (seen with JAX's): the fallback leaves anyway, with the line and status, and
+    releases the folder it held."""
+    out = tmp_path / "o"
+    code = textwrap.dedent(
+        f"""
+        import signal, time
+        from vgbp_jax import cli, files
+        held = files.locked({str(out)!r})
+        held.__enter__()
+        try:
+            cli._on_signal(signal.SIGTERM, None)
+        except BaseException:
+            pass  # swallowed, as where Python prints "Exception ignored in"
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
+    assert proc.returncode == 143
+    assert proc.stderr.strip() == "vgbp: terminated; no results written"
+    assert not out.exists()

@@ -537,8 +537,58 @@ class Terminated(BaseException):
     one) must not swallow it, or the run would go on to the end (measured: status 0 in CI)."""
 
 
-def _on_sigterm(signum, frame) -> None:
-    raise Terminated
+LEAVING = {signal.SIGINT: ("interrupted", 130), signal.SIGTERM: ("terminated", 143)}
+FALLBACK_SECONDS = 3.0  # how long a signal's exception may take to reach ``main``
+
+
+def _on_signal(signum, frame) -> None:
+    """Raise the signal's exception, and leave anyway should it not reach ``main`` in time.
+
+    Python runs a handler wherever the main thread is, and where that is a garbage-collector
+    callback or a ``__del__`` (JAX's run often), the exception is printed as "ignored" and lost:
+    the command went on to the end (measured: a SIGTERM lost during compilation, status 0 after
+    the whole run). The fallback timer then leaves with the same line and status."""
+    SIGNALLED.append(signum)
+    fallback = threading.Timer(FALLBACK_SECONDS, _abandon, (signum,))
+    fallback.daemon = True
+    fallback.start()
+    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+
+SIGNALLED: list[int] = []  # the signals this process received
+
+
+def _abandon(signum: int) -> None:
+    """Leave at once for ``signum``, from anywhere: the locks this process holds released."""
+    from vgbp_jax import files
+
+    files.abandon()
+    word, status = LEAVING[signum]
+    _leave(f"{word}; no results written", status)
+
+
+def _unraisable(hook):
+    """``sys.unraisablehook`` that leaves at once for a signal's exception Python could not
+    raise (in a garbage-collector callback, a ``__del__``), instead of printing it as ignored."""
+
+    def unraisable(info) -> None:
+        if isinstance(info.exc_value, KeyboardInterrupt | Terminated) and SIGNALLED:
+            _abandon(SIGNALLED[-1])
+        hook(info)
+
+    return unraisable
+
+
+def _excepthook(hook):
+    """``sys.excepthook`` that prints nothing for a signal's exception: an extension module
+    whose import it interrupted prints it so (jaxlib's), before raising an ImportError that
+    ``main`` turns into the signal's one line."""
+
+    def excepthook(kind, value, traceback) -> None:
+        if not (isinstance(value, KeyboardInterrupt | Terminated) and SIGNALLED):
+            hook(kind, value, traceback)
+
+    return excepthook
 
 
 def _leave(message: str, status: int) -> None:
@@ -554,15 +604,26 @@ def _leave(message: str, status: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     """The command line. Ctrl-C or SIGTERM at any point, the imports included (JAX's takes a
     second), leaves with one line and the signal's status."""
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, _on_signal)}
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where it is ignored
+        previous[signal.SIGINT] = signal.signal(signal.SIGINT, _on_signal)
+    hook, sys.unraisablehook = sys.unraisablehook, _unraisable(sys.unraisablehook)
+    excepthook, sys.excepthook = sys.excepthook, _excepthook(sys.excepthook)
+    SIGNALLED.clear()
     try:
         return _main(argv)
     except KeyboardInterrupt:
         _leave("interrupted; no results written", 130)
     except Terminated:
         _leave("terminated; no results written", 128 + signal.SIGTERM)
+    except Exception:
+        if SIGNALLED:  # the signal's exception turned into another (in an extension's import)
+            _abandon(SIGNALLED[-1])
+        raise
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook, sys.excepthook = hook, excepthook
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     return 1  # not reached
 
 

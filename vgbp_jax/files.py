@@ -113,6 +113,23 @@ class FolderBusy(Exception):
     """Another command is writing into the folder (reported in one line, exit status 2)."""
 
 
+_HELD: dict[Path, bool] = {}  # the lock files this process holds: did it create their folder?
+
+
+def abandon() -> None:
+    """Release what ``locked`` holds, for a process about to leave at once (``os._exit``)."""
+    for path, created in list(_HELD.items()):
+        _release(path, created)
+
+
+def _release(path: Path, created: bool) -> None:
+    _HELD.pop(path, None)
+    path.unlink(missing_ok=True)
+    if created:
+        with contextlib.suppress(OSError):
+            path.parent.rmdir()  # only if empty
+
+
 @contextlib.contextmanager
 def locked(out: Path) -> Iterator[None]:
     """Hold the folder ``out`` (created if missing) for one command: a second command into it
@@ -138,15 +155,13 @@ def locked(out: Path) -> Iterator[None]:
             if os.stat(path).st_ino == os.fstat(fd).st_ino:
                 break  # else its holder removed the file between our open and lock: again
         os.close(fd)
+    _HELD[path] = created
     try:
         remove_temporaries(out)
         yield
     finally:
-        path.unlink(missing_ok=True)
+        _release(path, created)
         os.close(fd)
-        if created:
-            with contextlib.suppress(OSError):
-                out.rmdir()  # only if empty
 
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # the figure formats the commands write
