@@ -521,7 +521,7 @@ def run_rows(name: str, rows: list[dict]) -> tuple[np.ndarray, list[list[str]]]:
             lambda *xs: np.concatenate(xs), *[experiment.batch_hp(c, 1) for c in chunk]
         )
         seeds = np.array([c["seed"] for c in chunk], np.uint32)
-        r, _, _, state = prog.fn(seeds, prog.place(hp))
+        r, *_, state = prog.fn(seeds, prog.place(hp))
         returns.append(np.asarray(r)[:n])
         leaves = jax.tree_util.tree_leaves_with_path(state)
         for i in range(n):

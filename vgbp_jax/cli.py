@@ -74,7 +74,7 @@ def add_devices_argument(parser: argparse.ArgumentParser, what: str = "seeds") -
         type=_nonnegative_int,
         default=None,
         metavar="D",
-        help=f"devices that share the {what}; on a CPU, D host devices (default 0: one per core)",
+        help=f"devices that share the {what}; on a CPU, at most one per core (default 0: all)",
     )
 
 
@@ -183,6 +183,13 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("runs") / spec.name
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
+    from vgbp_jax import config
+
+    for point in spec.points:  # in the float type just chosen, before the folder is prepared
+        try:
+            config.check_representable(point.cfg)
+        except config.ConfigError as exc:
+            raise config.ConfigError(f"sweep point {point.index}: {exc}") from None
 
     bar = None
 
@@ -222,10 +229,12 @@ def cmd_sweep(args) -> int:
     finally:
         if bar is not None:
             bar.close()
-    if not np.isfinite(res.returns).all():
-        p, s, t = np.argwhere(~np.isfinite(res.returns))[0]
+    bad = _nonfinite(res.returns, res.nonfinite)
+    if bad is not None:
+        p, s, t = bad
+        what = _nonfinite_what(res.returns, res.nonfinite, bad, spec.points[p].cfg)
         print(
-            f"{PROG}: error: {spec.name}: non-finite return at point {p}, seed {s}, trial "
+            f"{PROG}: error: {spec.name}: non-finite {what} at point {p}, seed {s}, trial "
             f"{t + 1}; no index written",
             file=sys.stderr,
         )
@@ -354,11 +363,12 @@ def cmd_run(args) -> int:
         writers.join()
     from vgbp_jax import files, plots, results
 
-    bad = ~np.isfinite(res.returns)
-    if bad.any():
-        seed_i, trial_i = np.argwhere(bad)[0]
+    bad = _nonfinite(res.returns, res.nonfinite)
+    if bad is not None:
+        seed_i, trial_i = bad
+        what = _nonfinite_what(res.returns, res.nonfinite, bad, cfg)
         print(
-            f"{PROG}: error: {cfg['experiment']}: non-finite return at seed {res.seeds[seed_i]}, "
+            f"{PROG}: error: {cfg['experiment']}: non-finite {what} at seed {res.seeds[seed_i]}, "
             f"trial {trial_i + 1}; no results written",
             file=sys.stderr,
         )
@@ -415,6 +425,25 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _nonfinite(returns: np.ndarray, nonfinite: np.ndarray) -> tuple | None:
+    """The first index (point, seed, trial or seed, trial), in row order, of a trial whose return
+    or whose agent state after it is not finite (``nonfinite``: see ``RunResult``); None if all
+    are finite. The run's numbers are then not results: nothing is written."""
+    bad = ~np.isfinite(returns) | (nonfinite >= 0)
+    return tuple(int(i) for i in np.argwhere(bad)[0]) if bad.any() else None
+
+
+def _nonfinite_what(returns, nonfinite, at: tuple, cfg: dict) -> str:
+    """What is not finite at index ``at``: the return, the agent state (naming its first
+    non-finite part), or both."""
+    from vgbp_jax import experiment
+
+    what = [] if np.isfinite(returns[at]) else ["return"]
+    if nonfinite[at] >= 0:
+        what.append(f"agent state ({experiment.state_parts(cfg)[nonfinite[at]]})")
+    return " and ".join(what)
+
+
 def _png(draw) -> bytes:
     """The PNG file that ``draw(file)`` writes, as bytes."""
     buf = io.BytesIO()
@@ -456,10 +485,14 @@ def host_devices(requested: int) -> None:
     """Make ``requested`` host devices (0: one per core) for XLA:CPU, before JAX's backend starts.
 
     XLA:CPU runs the many small ops of a step on one thread per device; with one host device per
-    core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Leaves an explicit
-    setting in XLA_FLAGS alone, and does nothing once a backend is running (the flag is read then).
+    core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Never more than
+    one per core: more would only pad the runs to more shares on the same cores (``--devices 99``
+    made 2 seeds 990 runs, 12.7 GB); asking for more is then refused, as ``--set devices=99``
+    is (``experiment.resolve_devices``). Leaves an explicit setting in XLA_FLAGS alone, and does
+    nothing once a backend is running (the flag is read then).
     """
-    count = requested or os.cpu_count() or 1
+    cores = os.cpu_count() or 1
+    count = min(requested, cores) if requested else cores
     flags = os.environ.get("XLA_FLAGS", "")
     if count > 1 and "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()

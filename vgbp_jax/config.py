@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgbp_jax.approx.llr import METRICS, REDUNDANCY_RULES, REPLACEMENT_RULES
-from vgbp_jax.approx.lstd import SOLVERS
+from vgbp_jax.approx.lstd import SOLVERS, WOODBURY_CHUNK
 from vgbp_jax.envs import REGISTRY as ENVS
 
 ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
@@ -470,6 +470,60 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
         # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
         # 20 x 20 systems run fine.
         raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
+    limit = lapack_batch_limit(cfg)
+    together = cfg["micro_batch"] or -(-cfg["seeds"] // max(cfg["devices"], 1))
+    if cfg["devices"] > 1 and limit is not None and together > limit:
+        raise ConfigError(lapack_problem(cfg, together, limit))
+
+
+# jaxlib's LAPACK kernels (0.10) cut a batch of factorisations of at least this many flops
+# (batch x n^3 for n x n matrices) into tasks for XLA:CPU's thread pool, and wait for them in a
+# thread of that pool. When several host devices factorise at once, every thread of the pool
+# waits so and none is left to run the tasks: the run hangs, at 1% CPU (found with 100 seeds,
+# micro_batch = 0, on two host devices: 50 runs at once per device).
+LAPACK_TASK_FLOPS = 200_000
+
+
+def lapack_batch_limit(cfg: dict[str, Any]) -> int | None:
+    """The most runs that a device may compute together (one micro-batch) when several devices
+    run at once: as many of the program's LAPACK factorisations as jaxlib never cuts into tasks
+    (25 of the LSTD critic's 20 x 20 Woodbury capacitance inverses); None for a program without
+    LAPACK calls (the LLR fits are unrolled Choleskys)."""
+    if "critic.solver" not in cfg:
+        return None
+    n = (
+        WOODBURY_CHUNK
+        if cfg["critic.solver"] == "woodbury"
+        else math.prod(cfg["critic.rbf.counts"])
+    )
+    return max(1, -(-LAPACK_TASK_FLOPS // n**3))
+
+
+def lapack_problem(cfg: dict[str, Any], together: int, limit: int) -> str:
+    """The one-line refusal of ``together`` runs at once per device on several devices."""
+    what = f"micro_batch={cfg['micro_batch']}" if cfg["micro_batch"] else "micro_batch=0"
+    return (
+        f"{what} computes {together} runs at once per device; with {cfg['algorithm']}'s LAPACK "
+        f"solves, more than {limit} hang XLA:CPU on several devices: set micro_batch to at most "
+        f"{limit} or use one device"
+    )
+
+
+def check_representable(cfg: dict[str, Any], dtype=None) -> None:
+    """Every traced number of ``cfg`` must survive the conversion to ``dtype`` (default: JAX's
+    float type, float32 without x64): 1e39 would become inf and 1e-50 zero, silently."""
+    dtype = np.dtype(dtype or jnp.result_type(float))
+    info = np.finfo(dtype)
+    sch = schema(cfg["env.name"], cfg["algorithm"])
+    for key, value in cfg.items():
+        if sch[key].static or not sch[key].kind.startswith("float"):
+            continue
+        for v in value if isinstance(value, list) else [value]:
+            if v != 0 and not float(info.tiny) <= abs(v) <= float(info.max):
+                raise ConfigError(
+                    f"{key}: {v!r} is outside the range of {dtype.name} "
+                    f"({info.tiny:.3g} .. {info.max:.3g} in magnitude); use --x64 for float64"
+                )
 
 
 def _check_rbf(cfg: dict[str, Any], env) -> None:
@@ -524,6 +578,7 @@ def traced_part(cfg: dict[str, Any], dtype=None) -> dict:
     ``env_params``). Host (NumPy) arrays: they become device arrays when the program is called,
     without a small compiled op per setting."""
     dtype = dtype or jnp.result_type(float)
+    check_representable(cfg, dtype)
     sch = schema(cfg["env.name"], cfg["algorithm"])
     flat = {}
     for k, v in cfg.items():

@@ -18,6 +18,8 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import json
+import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -136,14 +138,15 @@ class Program:
     env: Any
     agent: Agent
     fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], terminated[R, trials],
-    #               greedy-test returns[R, trials] or None, final agent states), for the runs
-    #               of one device
+    #               greedy-test returns[R, trials] or None, nonfinite[R, trials] (after each
+    #               trial, the first non-finite part of the agent state or -1: see
+    #               ``first_nonfinite``), final agent states), for the runs of one device
     devices: tuple = ()  # the devices that share the runs (empty: the default device)
     # For a run with progress reports, the same computation in pieces (see ``run_batch``):
     start: Callable | None = None  # jitted (seeds, hp) -> (initial agent states, trial keys)
     chunk: Callable | None = None  # jitted (states, trial keys, hp, first) -> (returns[R, c],
-    #               terminated[R, c], greedy-test returns or None, states) for trials
-    #               first .. first + c - 1
+    #               terminated[R, c], greedy-test returns or None, nonfinite[R, c], states)
+    #               for trials first .. first + c - 1
     on_trial: Callable[[int, int], None] | None = None  # (trials done, trials) after each chunk
     progress_chunk: int = 1  # trials per chunk
 
@@ -158,6 +161,42 @@ class Program:
     @property
     def steps(self) -> int:
         return self.static["env.steps"]
+
+
+def _float_leaves(state) -> list:
+    """The (path, leaf) pairs of ``state`` that can hold a NaN or an infinity, in a fixed order."""
+    pairs = jax.tree_util.tree_leaves_with_path(state)
+    return [(path, x) for path, x in pairs if jnp.issubdtype(x.dtype, jnp.inexact)]
+
+
+def first_nonfinite(state) -> jax.Array:
+    """Per run (the leading axis of every leaf of ``state``): the index of the first float part of
+    the agent state (``state_parts`` names them) that holds a NaN or an infinity, -1 if none.
+
+    An output of every trial, so that a run whose agent diverged is reported even when its returns
+    stay finite (a Sarsa critic whose weights are NaN still picks actions)."""
+    leaves = [x for _, x in _float_leaves(state)]
+    if not leaves:
+        return jnp.full(jax.tree.leaves(state)[0].shape[:1], -1, jnp.int32)
+    bad = jnp.stack([~jnp.isfinite(x.reshape(x.shape[0], -1)).all(axis=1) for x in leaves], 1)
+    return jnp.where(bad.any(axis=1), jnp.argmax(bad, axis=1), -1).astype(jnp.int32)
+
+
+def state_parts(cfg: dict[str, Any]) -> list[str]:
+    """The names of the float parts of ``cfg``'s agent state (``critic.matrix``, ``model.y``, ...),
+    indexed as ``first_nonfinite`` counts them. Traces ``init`` only: nothing is compiled."""
+    env, _ = envs.make(cfg["env.name"])
+    agent = agents.make(config.static_settings(cfg), env)
+    hp = jax.tree.map(lambda x: x[0], batch_hp(cfg, 1))
+    state = jax.eval_shape(agent.init, jax.random.PRNGKey(0), hp)
+    return [".".join(_key_name(k) for k in path) for path, _ in _float_leaves(state)]
+
+
+def _key_name(key) -> str:
+    for field in ("name", "key", "idx"):  # GetAttrKey, DictKey, SequenceKey
+        if hasattr(key, field):
+            return str(getattr(key, field))
+    return str(key)
 
 
 def in_micro_batches(f: Callable, micro: int, *args: Any) -> Any:
@@ -218,11 +257,12 @@ def build(
 
         def body(state, xs):
             i, keys = xs
-            return trial(state, keys, i, hp)
+            state, outs = trial(state, keys, i, hp)
+            return state, (*outs, first_nonfinite(state))
 
         state, outs = jax.lax.scan(body, state, (indices, trial_keys))
-        returns, terminated, greedy = (None if x is None else x.T for x in outs)
-        return returns, terminated, greedy, state
+        returns, terminated, greedy, nonfinite = (None if x is None else x.T for x in outs)
+        return returns, terminated, greedy, nonfinite, state
 
     def batch(seeds, hp, group):
         del group
@@ -356,7 +396,17 @@ def wait(x: jax.Array, poll: float = 0.05) -> None:
 
 def resolve_devices(cfg: dict[str, Any]) -> int:
     """The number of devices a run uses: ``devices``, or for 0 (auto) every available device, but
-    no more than there are seeds. On a CPU-only machine the CLI makes one host device per core."""
+    no more than there are micro-batches of seeds, and one where several would hang in LAPACK
+    (``config.lapack_batch_limit``; asked for explicitly, that is a ConfigError, as a smallest
+    call that cannot fit in memory is: ``check_memory``). ``seeds`` is the number of runs (a
+    sweep passes all of a program's). On a CPU-only machine the CLI makes one host device per
+    core."""
+    devices = _devices(cfg)
+    check_memory(cfg, devices)
+    return devices
+
+
+def _devices(cfg: dict[str, Any]) -> int:
     if cfg["devices"] == 0 and cfg.get("critic.solver") == "solve":
         return 1  # see config._check_consistency: this solver must not run on several devices
     want = cfg["devices"] or available_devices()
@@ -364,10 +414,48 @@ def resolve_devices(cfg: dict[str, Any]) -> int:
         raise config.ConfigError(
             f"devices: {want} requested but only {available_devices()} available"
         )
-    if cfg["devices"]:
-        return want
-    micro = cfg.get("micro_batch", 0) or 1  # auto: no more devices than there are micro-batches
-    return max(1, min(want, -(-cfg["seeds"] // micro)))
+    micro = cfg.get("micro_batch", 0)
+    if not cfg["devices"]:  # auto: no more devices than there are micro-batches
+        want = max(1, min(want, -(-cfg["seeds"] // (micro or 1))))
+    limit = config.lapack_batch_limit(cfg)
+    together = micro or -(-cfg["seeds"] // want)  # runs computed at once on a device
+    if want > 1 and limit is not None and together > limit:  # see config.LAPACK_TASK_FLOPS
+        if cfg["devices"]:
+            raise config.ConfigError(config.lapack_problem(cfg, together, limit))
+        return 1
+    return want
+
+
+def state_floats_at_least(cfg: dict[str, Any]) -> int:
+    """A lower bound of the numbers in one run's agent state, from its largest parts: the LLR
+    memories (N samples of inputs and outputs) and the LSTD critic's p x p matrix."""
+    env = envs.REGISTRY[cfg["env.name"]]
+    d, a = env.state_dim, env.action_dim
+    sizes = {"model": d + a + d, "critic": d + 1, "actor": d + a}  # inputs + outputs a sample
+    floats = sum(cfg[f"{k}.memory"] * n for k, n in sizes.items() if f"{k}.memory" in cfg)
+    if "critic.solver" in cfg:
+        floats += math.prod(cfg["critic.rbf.counts"]) ** 2
+    return floats
+
+
+def physical_memory() -> int:
+    """The machine's memory in bytes."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(cfg: dict[str, Any], devices: int) -> None:
+    """Refuse a run whose smallest call cannot fit in the machine: every device computes at least
+    one micro-batch (padded: 2 seeds with micro_batch = 1000000 are a million runs), whatever the
+    memory budget (which only cuts larger batches into chunks of such units)."""
+    unit = devices * max(cfg.get("micro_batch", 0), 1)
+    itemsize = np.dtype(jnp.result_type(float)).itemsize
+    need = unit * MEMORY_FACTOR * state_floats_at_least(cfg) * itemsize
+    if need > physical_memory():
+        raise config.ConfigError(
+            f"micro_batch={cfg.get('micro_batch', 0)} on {devices} device(s): {unit} runs at once "
+            f"need at least {need / 2**30:.1f} GB, more than this machine's "
+            f"{physical_memory() / 2**30:.1f} GB; lower micro_batch or the memories"
+        )
 
 
 def batch_hp(cfg: dict[str, Any], n_runs: int, dtype=None) -> dict:
@@ -409,6 +497,9 @@ class RunResult:
     run_seconds: float
     program: Program
     greedy_returns: np.ndarray | None = None  # (seeds, trials), with ``greedy_test``
+    # (seeds, trials): after each trial, the index of the first part of the agent state
+    # (``state_parts``) holding a NaN or an infinity, -1 where all of it is finite
+    nonfinite: np.ndarray | None = None
 
     @property
     def seed_steps_per_second(self) -> float:
@@ -532,7 +623,8 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
     if begun is None:
         begun = _execute(starts, parts)
     states, keys = [b[0] for b in begun], [b[1] for b in begun]
-    pieces: list = []  # per chunk: per device (returns, terminated, greedy-test returns or None)
+    pieces: list = []  # per chunk: per device (returns, terminated, greedy-test returns or None,
+    #                    nonfinite)
     reported = 0  # chunks whose results have arrived
 
     def report_until(done_chunks: int) -> None:
@@ -549,8 +641,8 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
             exe(state, k, part[1], f)
             for exe, state, k, part, f in zip(chunks, states, keys, parts, firsts(c), strict=True)
         ]
-        states = [out[3] for out in outs]
-        pieces.append([out[:3] for out in outs])
+        states = [out[-1] for out in outs]
+        pieces.append([out[:-1] for out in outs])
     report_until(len(pieces))
 
     def joined(d: int, i: int):  # output i of device d, its chunks joined along the trials
@@ -560,7 +652,7 @@ def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
         return np.concatenate([np.asarray(x) for x in per_chunk], axis=1)
 
     outs = [
-        (joined(d, 0), joined(d, 1), joined(d, 2), jax.tree.map(np.asarray, states[d]))
+        (*(joined(d, i) for i in range(4)), jax.tree.map(np.asarray, states[d]))
         for d in range(len(parts))
     ]
     return compiled, t1, outs
@@ -684,6 +776,7 @@ def join_runs(parts: list[RunResult]) -> RunResult:
         sum(p.run_seconds for p in parts),
         parts[0].program,
         greedy,
+        cat(*(p.nonfinite for p in parts)),
     )
 
 
@@ -738,7 +831,9 @@ def run_batch(
     t2 = time.perf_counter()
     # The results and final agent states on the host, without the padding runs: plain NumPy
     # pytrees whatever devices the run used.
-    returns, terminated, greedy, state = jax.tree.map(lambda x: x[:n], _gather(outs))
+    returns, terminated, greedy, nonfinite, state = jax.tree.map(lambda x: x[:n], _gather(outs))
     hp = jax.tree.map(lambda x: np.asarray(x)[:n], hp)
-    result = RunResult(returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog, greedy)
+    result = RunResult(
+        returns, terminated, seeds, state, hp, t1 - t0, t2 - t1, prog, greedy, nonfinite
+    )
     return result, compiled

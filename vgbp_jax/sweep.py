@@ -167,6 +167,7 @@ class SweepResult:
     computed_chunks: int
     reused_chunks: int
     point_seconds: np.ndarray  # each point's share of its program's run time (this invocation)
+    nonfinite: np.ndarray | None = None  # (points, seeds, trials): see experiment.RunResult
 
     @property
     def seed_steps_per_second(self) -> float:
@@ -203,6 +204,7 @@ def run(
     returns = np.full((n_points, n_seeds, trials), np.nan)
     terminated = np.zeros((n_points, n_seeds, trials), bool)
     greedy = np.full((n_points, n_seeds, trials), np.nan)
+    nonfinite = np.full((n_points, n_seeds, trials), -1, np.int32)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     groups = programs(sweep)
     layout = []  # (group index, its points, its program, chunk size, chunk starts)
@@ -237,6 +239,7 @@ def run(
                 with np.load(path) as f:
                     r, t = f["returns"], f["terminated"]
                     gr = f["greedy"] if "greedy" in f else None
+                    nf = f["nonfinite"] if "nonfinite" in f else np.full(t.shape, -1)
                     seconds = float(f["run_seconds"])
                 run_s += seconds  # the chunk's own compute time, from when it ran
                 group_s += seconds
@@ -257,8 +260,8 @@ def run(
                 compiled = compiled_now
                 run_s += res.run_seconds
                 group_s += res.run_seconds
-                r, t, gr = res.returns, res.terminated, res.greedy_returns
-                extra = {} if gr is None else {"greedy": gr}
+                r, t, gr, nf = res.returns, res.terminated, res.greedy_returns, res.nonfinite
+                extra = {"nonfinite": nf} if gr is None else {"greedy": gr, "nonfinite": nf}
                 files.atomic_write(
                     path,
                     functools.partial(
@@ -270,6 +273,7 @@ def run(
                 idx = pts[point_of[lo + j]].index
                 returns[idx, (lo + j) % n_seeds] = r[j]
                 terminated[idx, (lo + j) % n_seeds] = t[j]
+                nonfinite[idx, (lo + j) % n_seeds] = nf[j]
                 if gr is not None:
                     greedy[idx, (lo + j) % n_seeds] = gr[j]
             done_points = int(np.sum(~np.isnan(returns[:, :, 0]).any(axis=1)))
@@ -289,6 +293,7 @@ def run(
         computed,
         reused,
         point_seconds,
+        nonfinite,
     )
 
 
