@@ -228,3 +228,21 @@ def test_the_found_hang_and_the_largest_batch_allowed_on_two_devices_finish(tmp_
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "run" / "summary.json").exists()
+
+
+def test_a_sweep_whose_program_would_hang_on_two_devices_is_refused_before_the_folder(tmp_path):
+    """Each point alone computes 10 runs at once per device; the program of all three, 30."""
+    if experiment.available_devices() < 2:
+        pytest.skip("needs two devices")
+    sweep = tmp_path / "together.toml"
+    sweep.write_text(
+        '[sweep]\nexperiment = "pendulum-vgbp-lstd"\nseeds = 20\n'
+        "[sweep.set]\ntrials = 3\nmicro_batch = 0\n"
+        '[sweep.axes]\n"critic.lambda" = [0.1, 0.2, 0.3]\n'
+    )
+    out = tmp_path / "sweep"
+    argv = ["sweep", str(sweep), "--devices", "2", "--no-progress", "--out", str(out)]
+    rc, _, err = run_main(argv)
+    assert rc == 2
+    assert "micro_batch=0 computes 30 runs at once per device" in one_error_line(err)
+    assert not out.exists()

@@ -183,13 +183,7 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("runs") / spec.name
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
-    from vgbp_jax import config
-
-    for point in spec.points:  # in the float type just chosen, before the folder is prepared
-        try:
-            config.check_representable(point.cfg)
-        except config.ConfigError as exc:
-            raise config.ConfigError(f"sweep point {point.index}: {exc}") from None
+    _check_sweep(spec)
 
     bar = None
 
@@ -247,6 +241,22 @@ def cmd_sweep(args) -> int:
         f"computed, {res.reused_chunks} reused; wrote {out}"
     )
     return 0
+
+
+def _check_sweep(spec) -> None:
+    """What a sweep's points cannot say alone, refused before its folder is prepared: their
+    numbers in the float type just chosen, and the devices of each program, which computes the
+    runs of all its points together (``experiment.resolve_devices``, as ``sweep.run`` calls it)."""
+    from vgbp_jax import config, experiment
+    from vgbp_jax import sweep as sweeps
+
+    for point in spec.points:
+        try:
+            config.check_representable(point.cfg)
+        except config.ConfigError as exc:
+            raise config.ConfigError(f"sweep point {point.index}: {exc}") from None
+    for points in sweeps.programs(spec):
+        experiment.resolve_devices({**points[0].cfg, "seeds": len(points) * spec.seeds})
 
 
 def cmd_bench(args) -> int:

@@ -467,8 +467,8 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
         raise ConfigError("action.grid_points: the grid over every action dimension exceeds 10000")
     if cfg["devices"] > 1 and cfg.get("critic.solver") == "solve":
         # XLA:CPU hangs when several host devices run the 400 x 400 LAPACK factorisation of the
-        # per-trial solve concurrently (REFERENCE.md; reproduced here). The Woodbury solver's
-        # 20 x 20 systems run fine.
+        # per-trial solve concurrently (see LAPACK_TASK_FLOPS: any batch of them is cut into
+        # tasks). The Woodbury solver's 20 x 20 systems run fine in micro-batches of up to 25.
         raise ConfigError("critic.solver=solve cannot run on several devices; use woodbury")
     limit = lapack_batch_limit(cfg)
     together = cfg["micro_batch"] or -(-cfg["seeds"] // max(cfg["devices"], 1))
