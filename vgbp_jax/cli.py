@@ -325,9 +325,6 @@ def cmd_run(args) -> int:
 
     from vgbp_jax import experiment
 
-    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
-    # the main thread loads or compiles the run's programs.
-    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     trials = cfg["trials"]
     bar = None
     # The writers' imports (xarray with pandas, matplotlib: 0.6-1.2 s) are not needed before the
@@ -361,6 +358,10 @@ def cmd_run(args) -> int:
         on_trial=None if args.no_progress else on_trial,
         memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
     )
+    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
+    # the main thread loads or compiles the run's programs (after the plan has checked the
+    # settings: the thread must not be the first to meet a value float32 cannot hold).
+    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     parts, evaluations = [], []
     try:
         for res in runs.results(on_compiled=compiled):
