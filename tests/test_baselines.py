@@ -54,13 +54,20 @@ def np_value(x, y, n_valid, s, k, w, ridge):
 
 
 @pytest.mark.parametrize("n_valid", [5, 60])
-def test_llr_critic_step_matches_numpy(x64, rng, n_valid):
+@pytest.mark.parametrize("insert", ["target", "eligible"])
+def test_llr_critic_step_matches_numpy(x64, rng, n_valid, insert):
     """One VGBP-LLR step: V(s_k) looked up when acting, the TD error (15), replacing traces over
-    the K neighbours of s_k (16), the value step (17), and the new sample (s_k | V(s_k) + delta)."""
+    the K neighbours of s_k (16), the value step (17), and the new sample (s_k | V(s_k) + delta),
+    or with ``critic.insert = "eligible"`` (s_k | V(s_k) + alpha delta) as in [6]'s code."""
     n_slots, k, alpha, lam, gamma, ridge = 80, 20, 0.1, 0.65, 0.97, 1e-2
     cfg, agent, hp = setup(
         "pendulum-vgbp-llr",
-        **{"critic.memory": n_slots, "model.memory": 50, "critic.ridge": ridge},
+        **{
+            "critic.memory": n_slots,
+            "model.memory": 50,
+            "critic.ridge": ridge,
+            "critic.insert": insert,
+        },
     )
     w = np.array(cfg["critic.scaling"])
     state = agent.init(jax.random.PRNGKey(0), hp)
@@ -82,7 +89,8 @@ def test_llr_critic_step_matches_numpy(x64, rng, n_valid):
     trace = gamma * lam * trace0
     trace[idx] = 1.0  # eq. (16), replacing
     y_ref = y + alpha * delta * trace  # eq. (17)
-    y_ref[n_valid] = v + delta  # the visit's sample, in the next free slot
+    # the visit's sample, in the next free slot
+    y_ref[n_valid] = v + (alpha if insert == "eligible" else 1.0) * delta
     trace[n_valid] = 1.0
     got = state.critic
     np.testing.assert_allclose(np.asarray(got.memory.y[0]), y_ref, rtol=1e-9, atol=1e-9)
@@ -210,8 +218,9 @@ def test_sarsa_epsilon_schedule():
     assert got[0] == 1.0 and got[-1] == pytest.approx(0.1)
 
 
-def sarsa_numpy(phis, acts, rewards, terminal, alpha, gamma, lam, n_actions):
-    """Eqs. (10), (13), (14) step by step: theta_{a} . phi per action, accumulating traces."""
+def sarsa_numpy(phis, acts, rewards, terminal, alpha, gamma, lam, n_actions, replacing=False):
+    """Eqs. (10), (13), (14) step by step: theta_{a} . phi per action, accumulating traces (or
+    replacing ones, each capped at the current activation: e = max(lambda gamma e, dQ/dtheta))."""
     p = phis.shape[1]
     theta = np.zeros((n_actions, p))
     e = np.zeros_like(theta)
@@ -221,16 +230,17 @@ def sarsa_numpy(phis, acts, rewards, terminal, alpha, gamma, lam, n_actions):
         delta = rewards[k] + gamma * q_next - q
         grad = np.zeros_like(theta)
         grad[acts[k]] = phis[k]
-        e = lam * gamma * e + grad
+        e = np.maximum(lam * gamma * e, grad) if replacing else lam * gamma * e + grad
         theta = theta + alpha * delta * e
     return theta
 
 
-def test_sarsa_steps_match_numpy(x64, rng):
+@pytest.mark.parametrize("trace", ["accumulating", "replacing"])
+def test_sarsa_steps_match_numpy(x64, rng, trace):
     """Acting and observing along a random state sequence reproduces the NumPy Sarsa(lambda)
     loop on the actions the agent picked, including a terminal last step."""
     counts = [6, 6]
-    cfg, agent, hp = setup("pendulum-sarsa", **{"critic.rbf.counts": counts})
+    cfg, agent, hp = setup("pendulum-sarsa", **{"critic.rbf.counts": counts, "critic.trace": trace})
     grid = ref.make_rbf_grid(counts, cfg["critic.rbf.low"], cfg["critic.rbf.high"], PERIODIC)
     state = agent.init(jax.random.PRNGKey(0), hp)
     states = random_states(rng, 31)
@@ -255,7 +265,7 @@ def test_sarsa_steps_match_numpy(x64, rng):
         a, state = agent.act(state, jnp.asarray(states[k + 1]), noise, jnp.int32(k + 1), hp)
         acts.append(int(np.argmin(np.abs(np.asarray(cfg["actions"]) - float(a[0])))))
     phis = np.stack([ref.rbf_features(s, grid) for s in states])
-    want = sarsa_numpy(phis, acts, rewards, terminal, 0.5, 0.97, 0.85, 3)
+    want = sarsa_numpy(phis, acts, rewards, terminal, 0.5, 0.97, 0.85, 3, trace == "replacing")
     np.testing.assert_allclose(np.asarray(state.theta), want, rtol=1e-9, atol=1e-9)
     assert np.abs(want).max() > 1.0
     assert len(set(acts)) > 1  # epsilon = 1 in the first trial: random actions

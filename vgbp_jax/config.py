@@ -250,6 +250,8 @@ def _llr_critic() -> dict[str, Setting]:
         "critic.extrapolate": Setting("bool", True, static=True),  # see llr.no_extrapolation
         # with extrapolate false: a query outside its neighbours' box updates its nearest only
         "critic.robust_nearest": Setting("bool", False, static=True),
+        # what a visit stores (components.llr_critic): V + delta, or V + alpha delta as [6]'s code
+        "critic.insert": Setting("str", "target", static=True, choices=("target", "eligible")),
     }
 
 
@@ -287,6 +289,9 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
     if algorithm == "sarsa":  # Section III-A and VI-A.3, eqs. (10)-(14), (43)
         return {
             "critic.lambda": Setting("float", 0.85, lo=0.0, hi=1.0, doc="trace decay"),
+            "critic.trace": Setting(
+                "str", "accumulating", static=True, choices=("accumulating", "replacing")
+            ),
             **_rate_settings("critic", 0.5),
             **_rbf_settings(),
             "actions": Setting("float[]", [-3.0, 0.0, 3.0], static=True, doc="the action set"),

@@ -268,7 +268,9 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     delta = r + gamma V(s_{k+1}) - V(s_k) (eq. (15)); replacing traces over the samples, e <-
     gamma lambda e, then e_i = 1 for the K neighbours of s_k (eq. (16), with dV(s_k)/dV_i taken
     as 1 for each neighbour, as in [6]); the stored values move along delta e with the learning rate
-    (eq. (17)); and the visit adds the sample (s_k | V(s_k) + delta) with trace 1 (REFERENCE.md).
+    (eq. (17)); and the visit adds the sample (s_k | V(s_k) + delta) with trace 1, or with
+    ``critic.insert = "eligible"`` the sample (s_k | V(s_k)) with trace 1 before the step, which
+    moves it to V(s_k) + alpha delta, as the LLR of [6]'s public code and GRL's do.
     An empty memory predicts 0: the same optimistic start as LSTD's b_0 = 0, since all rewards are
     negative. Traces restart each trial.
     """
@@ -282,6 +284,9 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     robust_nearest = static.get("critic.robust_nearest", False)
     metric = static.get("critic.metric", "euclidean")
     refit = static.get("critic.refit", False)
+    # "target": the visit stores V(s_k) + delta; "eligible": it stores V(s_k) as one more
+    # eligible sample, so this step's update moves it to V(s_k) + alpha delta ([6]'s code)
+    eligible_insert = static.get("critic.insert", "target") == "eligible"
     # [6]'s insertion steps (llr.admit): before the TD update, from the memory as it was
     prepare = refit or rule in llr.REDUNDANCY_RULES
 
@@ -349,13 +354,17 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         decayed = hp["gamma"] * c["lambda"] * state.trace
         trace = decayed.at[state.neighbours].max(state.weight)
         trace = jnp.where(tr.mask > 0, trace, state.trace)
+        if not prepare:  # the rules here pick a slot by the inputs only, not the values
+            slot = llr.insert_slot(mem, tr.s, c["scaling"], periodic, rule, u, metric)
+        if eligible_insert:
+            mem = llr.write(mem, slot, tr.s, state.value[None], tr.mask > 0, measure)
+            trace = jnp.where(tr.mask > 0, trace.at[slot].set(1.0), trace)
         # Eq. (17) through the learning-rate transformation.
         y, opt = rates.ascend(tx(hp), mem.y, delta * trace[None, :], state.opt)
         mem = mem._replace(y=y)
-        if not prepare:
-            slot = llr.insert_slot(mem, tr.s, c["scaling"], periodic, rule, u, metric)
-        mem = llr.write(mem, slot, tr.s, new_value, tr.mask > 0, measure)
-        trace = jnp.where(tr.mask > 0, trace.at[slot].set(1.0), trace)
+        if not eligible_insert:
+            mem = llr.write(mem, slot, tr.s, new_value, tr.mask > 0, measure)
+            trace = jnp.where(tr.mask > 0, trace.at[slot].set(1.0), trace)
         return state._replace(memory=mem, trace=trace, opt=opt), grad_next
 
     def end_of_trial(state: LLRCriticState, traj: Transition, hp):

@@ -2,7 +2,8 @@
 
 Q(s, a) = theta_a^T phi_b(s) for each action a of a discrete set ({-3, 0, 3} V), with one copy of
 the 20 x 20 RBF grid per action (p = 3 x 400 = 1200). The TD error eq. (10), accumulating traces
-eq. (13) and the step eq. (14), with the learning rate as an optax transformation; epsilon-greedy
+eq. (13) (or, with ``critic.trace = "replacing"``, e = max(gamma lambda e, dQ/dtheta) as in GRL's
+Sarsa) and the step eq. (14), with the learning rate as an optax transformation; epsilon-greedy
 action selection with epsilon = max(eps_min, decay^(trial - 1)) (eq. (43)).
 
 The update needs a_{k+1}, which is chosen after observing s_{k+1} with the parameters before the
@@ -58,6 +59,7 @@ def make(static: dict[str, Any], env) -> Agent:
     p = math.prod(counts)
     actions = jnp.asarray(static["actions"])
     n_actions = len(static["actions"])
+    replacing = static.get("critic.trace", "accumulating") == "replacing"
 
     def grid(hp):
         c = hp["critic"]["rbf"]
@@ -104,9 +106,11 @@ def make(static: dict[str, Any], env) -> Agent:
         q = state.theta[pend.action] @ pend.phi
         delta = pend.mask * td_error(pend.r, q_next, q, hp["gamma"], pend.terminal)
         grad = jax.nn.one_hot(pend.action, n_actions, dtype=pend.phi.dtype)[:, None] * pend.phi
-        trace = jnp.where(
-            pend.mask > 0, hp["gamma"] * c["lambda"] * state.trace + grad, state.trace
-        )
+        decayed = hp["gamma"] * c["lambda"] * state.trace
+        # eq. (13) accumulates; a replacing trace (GRL's Sarsa) caps each feature's trace at its
+        # current activation, so a state held for many steps cannot build up a trace above 1
+        new = jnp.maximum(decayed, grad) if replacing else decayed + grad
+        trace = jnp.where(pend.mask > 0, new, state.trace)
         theta, opt = rates.ascend(tx(hp), state.theta, delta * trace, state.opt)
         return state._replace(theta=theta, trace=trace, opt=opt)
 
