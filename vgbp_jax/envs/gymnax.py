@@ -36,6 +36,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from vgbp_jax import envs
 from vgbp_jax.envs import base
 from vgbp_jax.envs.manipulator import Manipulator, ManipulatorParams
 from vgbp_jax.envs.pendulum import Pendulum, PendulumParams
@@ -113,7 +114,12 @@ class _System(environment.Environment):
         return self.get_obs(state, params), state, reward, done, info
 
     def reset_env(self, key, params):
-        _, engine_state = self.engine.reset(key, params.physics, self.start_trial(key))
+        return self.start(params, self.start_trial(key))
+
+    def start(self, params, trial) -> tuple[jax.Array, EnvState]:
+        """Observation and state at the start of the engine's trial number ``trial`` (the
+        manipulator's corner ``trial % 4``), for evaluating a policy from every start state."""
+        _, engine_state = self.engine.reset(None, params.physics, trial)
         state = EnvState(time=engine_state.t, s=engine_state.s)
         return self.get_obs(state, params), state
 
@@ -121,6 +127,11 @@ class _System(environment.Environment):
         """Which of the engine's start states a new episode begins from."""
         del key
         return jnp.zeros((), jnp.int32)
+
+    @property
+    def start_states(self) -> int:
+        """How many start states the engine has (its trials cycle through them)."""
+        return getattr(self.engine, "start_states", 1)
 
     def is_terminal(self, state: EnvState, params) -> jax.Array:
         """The time limit only; the manipulator adds its operating range."""
@@ -161,7 +172,7 @@ class ManipulatorReach(_System):
     obs_dim = 4
 
     def start_trial(self, key) -> jax.Array:
-        return jax.random.randint(key, (), 0, Manipulator.start_states)
+        return jax.random.randint(key, (), 0, self.start_states)
 
     def get_obs(self, state: EnvState, params=None, key=None) -> jax.Array:
         return state.s
@@ -176,13 +187,9 @@ REGISTRY: dict[str, type[_System]] = {"pendulum": PendulumSwingUp, "manipulator"
 def make(name: str, **physics: Any) -> tuple[_System, Any]:
     """``(env, env_params)`` for ``name`` in "pendulum", "manipulator"; keyword arguments replace
     fields of the engine's parameters (e.g. ``steps=50``, which sets ``max_steps_in_episode``)."""
-    try:
-        env = REGISTRY[name]()
-    except KeyError:
-        raise ValueError(
-            f"unknown environment {name!r}; known: {', '.join(sorted(REGISTRY))}"
-        ) from None
-    params = dataclasses.replace(env.default_params.physics, **physics)
+    _, defaults = envs.make(name)  # the engine's check of the name and its parameters
+    params = dataclasses.replace(defaults, **physics)
+    env = REGISTRY[name]()
     return env, env.params_cls(max_steps_in_episode=params.steps, physics=params)
 
 
