@@ -173,8 +173,8 @@ def test_vgbp_lstd_learns_a_swing_up():
     assert mean[0] < -3000
     assert mean[-5:].mean() > mean[0] + 1000
     assert mean[-5:].mean() > -2500
-    # never better than the optimum of the task (about -749, docs/paper-gaps.md): that would be a bug in
-    # the simulator or in the bookkeeping of the returns
+    # never better than the optimum of the task (about -749, docs/paper-gaps.md): that would be
+    # a bug in the simulator or in the bookkeeping of the returns
     assert r.max() < -740
 
 

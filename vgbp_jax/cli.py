@@ -22,9 +22,12 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 # NumPy (and JAX) are imported inside the commands, not here: a Ctrl-C during an import at module
 # level, before ``main`` catches it, ended in a traceback (measured: 0.1-0.8 s into start-up).
+if TYPE_CHECKING:
+    import numpy as np
 
 PROG = "vgbp"
 
@@ -82,7 +85,7 @@ def add_devices_argument(parser: argparse.ArgumentParser, what: str = "seeds") -
         type=_nonnegative_int,
         default=None,
         metavar="D",
-        help=f"devices that share the {what}; on a CPU, D host devices (default 0: one per core)",
+        help=f"devices that share the {what}; on a CPU, at most one per core (default 0: all)",
     )
 
 
@@ -210,8 +213,6 @@ def _read_run(folder: Path):
 
 
 def cmd_sweep(args) -> int:
-    import numpy as np
-
     from vgbp_jax import files
     from vgbp_jax import sweep as sweeps
 
@@ -219,6 +220,7 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("runs") / spec.name
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
+    _check_sweep(spec)
 
     bar = None
 
@@ -265,10 +267,12 @@ def cmd_sweep(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
-        if not np.isfinite(res.returns).all():
-            p, s, t = np.argwhere(~np.isfinite(res.returns))[0]
+        bad = _nonfinite(res.returns, res.nonfinite)
+        if bad is not None:
+            p, s, t = bad
+            what = _nonfinite_what(res.returns, res.nonfinite, bad, spec.points[p].cfg)
             print(
-                f"{PROG}: error: {spec.name}: non-finite return at point {p}, seed {s}, trial "
+                f"{PROG}: error: {spec.name}: non-finite {what} at point {p}, seed {s}, trial "
                 f"{t + 1}; no index written",
                 file=sys.stderr,
             )
@@ -281,6 +285,22 @@ def cmd_sweep(args) -> int:
         f"computed, {res.reused_chunks} reused; wrote {out}"
     )
     return 0
+
+
+def _check_sweep(spec) -> None:
+    """What a sweep's points cannot say alone, refused before its folder is prepared: their
+    numbers in the float type just chosen, and the devices of each program, which computes the
+    runs of all its points together (``experiment.resolve_devices``, as ``sweep.run`` calls it)."""
+    from vgbp_jax import config, experiment
+    from vgbp_jax import sweep as sweeps
+
+    for point in spec.points:
+        try:
+            config.check_representable(point.cfg)
+        except config.ConfigError as exc:
+            raise config.ConfigError(f"sweep point {point.index}: {exc}") from None
+    for points in sweeps.programs(spec):
+        experiment.resolve_devices({**points[0].cfg, "seeds": len(points) * spec.seeds})
 
 
 def cmd_bench(args) -> int:
@@ -355,13 +375,8 @@ def cmd_run(args) -> int:
 
 def _run_into(args, cfg: dict, out: Path) -> int:
     """``vgbp run`` once its folder is checked and held: run, then write the results."""
-    import numpy as np
-
     from vgbp_jax import experiment
 
-    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
-    # the main thread loads or compiles the run's programs.
-    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     trials = cfg["trials"]
     bar = None
     # The writers' imports (xarray with pandas, matplotlib: 0.6-1.2 s) are not needed before the
@@ -395,6 +410,10 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         on_trial=None if args.no_progress else on_trial,
         memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
     )
+    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
+    # the main thread loads or compiles the run's programs (after the plan has checked the
+    # settings: the thread must not be the first to meet a value float32 cannot hold).
+    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     parts, evaluations = [], []
     try:
         for res in runs.results(on_compiled=compiled):
@@ -410,11 +429,12 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         writers.join()
     from vgbp_jax import files, plots, results
 
-    bad = ~np.isfinite(res.returns)
-    if bad.any():
-        seed_i, trial_i = np.argwhere(bad)[0]
+    bad = _nonfinite(res.returns, res.nonfinite)
+    if bad is not None:
+        seed_i, trial_i = bad
+        what = _nonfinite_what(res.returns, res.nonfinite, bad, cfg)
         print(
-            f"{PROG}: error: {cfg['experiment']}: non-finite return at seed {res.seeds[seed_i]}, "
+            f"{PROG}: error: {cfg['experiment']}: non-finite {what} at seed {res.seeds[seed_i]}, "
             f"trial {trial_i + 1}; no results written",
             file=sys.stderr,
         )
@@ -476,6 +496,29 @@ def _run_into(args, cfg: dict, out: Path) -> int:
     return 0
 
 
+def _nonfinite(returns: np.ndarray, nonfinite: np.ndarray) -> tuple | None:
+    """The first index (point, seed, trial or seed, trial), in row order, of a trial whose return
+    or whose agent state after it is not finite (``nonfinite``: see ``RunResult``); None if all
+    are finite. The run's numbers are then not results: nothing is written."""
+    import numpy as np
+
+    bad = ~np.isfinite(returns) | (nonfinite >= 0)
+    return tuple(int(i) for i in np.argwhere(bad)[0]) if bad.any() else None
+
+
+def _nonfinite_what(returns, nonfinite, at: tuple, cfg: dict) -> str:
+    """What is not finite at index ``at``: the return, the agent state (naming its first
+    non-finite part), or both."""
+    import numpy as np
+
+    from vgbp_jax import experiment
+
+    what = [] if np.isfinite(returns[at]) else ["return"]
+    if nonfinite[at] >= 0:
+        what.append(f"agent state ({experiment.state_parts(cfg)[nonfinite[at]]})")
+    return " and ".join(what)
+
+
 def _png(draw) -> bytes:
     """The PNG file that ``draw(file)`` writes, as bytes."""
     buf = io.BytesIO()
@@ -517,10 +560,14 @@ def host_devices(requested: int) -> None:
     """Make ``requested`` host devices (0: one per core) for XLA:CPU, before JAX's backend starts.
 
     XLA:CPU runs the many small ops of a step on one thread per device; with one host device per
-    core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Leaves an explicit
-    setting in XLA_FLAGS alone, and does nothing once a backend is running (the flag is read then).
+    core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Never more than
+    one per core: more would only pad the runs to more shares on the same cores (``--devices 99``
+    made 2 seeds 990 runs, 12.7 GB); asking for more is then refused, as ``--set devices=99``
+    is (``experiment.resolve_devices``). Leaves an explicit setting in XLA_FLAGS alone, and does
+    nothing once a backend is running (the flag is read then).
     """
-    count = requested or os.cpu_count() or 1
+    cores = os.cpu_count() or 1
+    count = min(requested, cores) if requested else cores
     flags = os.environ.get("XLA_FLAGS", "")
     if count > 1 and "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()

@@ -206,6 +206,7 @@ class SweepResult:
     computed_chunks: int
     reused_chunks: int
     point_seconds: np.ndarray  # each point's share of its program's run time (this invocation)
+    nonfinite: np.ndarray | None = None  # (points, seeds, trials): see experiment.RunResult
 
     @property
     def seed_steps_per_second(self) -> float:
@@ -264,6 +265,7 @@ class Chunk:
     greedy: np.ndarray | None
     run_seconds: float
     identity: dict[str, Any]
+    nonfinite: np.ndarray | None = None  # (rows, trials): see experiment.RunResult
 
 
 class DamagedChunk(ValueError):
@@ -271,7 +273,7 @@ class DamagedChunk(ValueError):
 
 
 def save_chunk(path: Path, chunk: Chunk) -> None:
-    extra = {} if chunk.greedy is None else {"greedy": chunk.greedy}
+    extra = {k: v for k in ("greedy", "nonfinite") if (v := getattr(chunk, k)) is not None}
     arrays = dict(point=chunk.point, seed=chunk.seed, returns=chunk.returns)
     arrays.update(terminated=chunk.terminated, run_seconds=chunk.run_seconds)
     ident = np.asarray(json.dumps(chunk.identity, sort_keys=True))
@@ -295,12 +297,13 @@ def read_chunk(path: Path, trials: int) -> Chunk:
             np.asarray(arrays["greedy"], np.float64) if "greedy" in arrays else None,
             float(arrays["run_seconds"]),
             identity if isinstance(identity, dict) else {},
+            np.asarray(arrays["nonfinite"], np.int32) if "nonfinite" in arrays else None,
         )
     except Exception as exc:  # a damaged zip or array raises any of several errors
         raise DamagedChunk(f"{path.name}: {type(exc).__name__}: {exc}") from None
     rows = len(chunk.point) if "point" in arrays else len(chunk.returns)
     shapes = [chunk.returns.shape, chunk.terminated.shape]
-    shapes += [] if chunk.greedy is None else [chunk.greedy.shape]
+    shapes += [x.shape for x in (chunk.greedy, chunk.nonfinite) if x is not None]
     if any(shape != (rows, trials) for shape in shapes) or len(chunk.seed) != len(chunk.point):
         raise DamagedChunk(f"{path.name}: its arrays do not have one row per run")
     return chunk
@@ -410,6 +413,7 @@ def run(
     returns = np.full((n_points, n_seeds, trials), np.nan)
     terminated = np.zeros((n_points, n_seeds, trials), bool)
     greedy = np.full((n_points, n_seeds, trials), np.nan)
+    nonfinite = np.full((n_points, n_seeds, trials), -1, np.int32)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     groups = groups if groups is not None else layout(sweep, on_trial)
     resume = resume if resume is not None else scan(sweep, groups, out)
@@ -429,6 +433,8 @@ def run(
         terminated[p, s] = chunk.terminated[rows]
         if chunk.greedy is not None:
             greedy[p, s] = chunk.greedy[rows]
+        if chunk.nonfinite is not None:
+            nonfinite[p, s] = chunk.nonfinite[rows]
 
     def report(computed_now: bool) -> None:
         if on_chunk is not None:
@@ -479,6 +485,7 @@ def run(
                 res.greedy_returns,
                 res.run_seconds,
                 chunk_identity(g, set(point.tolist())),
+                res.nonfinite,
             )
             save_chunk(chunk.path, chunk)
             store(chunk, slice(None))
@@ -498,6 +505,7 @@ def run(
         computed,
         len(resume.chunks),
         point_seconds,
+        nonfinite,
     )
 
 
