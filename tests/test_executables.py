@@ -1,18 +1,21 @@
 """The store of compiled programs (``vgbp_jax.executables``): a stored program is loaded without
 tracing and computes bitwise what the freshly compiled one did, with or without progress
-reports; programs with a host callback are not stored; a damaged entry is compiled again; other
-settings get entries of their own; and a new process loads what another stored (XLA:CPU's
-LAPACK kernels must be set up first: without that the loaded program crashed)."""
+reports; programs with a host callback are not stored; a damaged entry (checksum) is compiled
+again with one warning line; everything that can change a program (settings, dependencies,
+device) changes the key; and a new process loads what another stored (XLA:CPU's LAPACK kernels
+must be set up first: without that the loaded program crashed). Fault injection in fresh
+processes: tests/test_caches.py."""
 
 from __future__ import annotations
 
 import collections
+import importlib.metadata
 import os
 import subprocess
+import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
@@ -31,7 +34,7 @@ def store(tmp_path):
 
 
 def entries(store) -> list:
-    return sorted(store.rglob("*.pkl"))
+    return sorted(store.rglob(f"*{executables.SUFFIX}"))
 
 
 def counted_run(monkeypatch, cfg, **kwargs):
@@ -66,7 +69,7 @@ def test_a_stored_program_loads_without_tracing_and_computes_the_same(store, mon
     cfg = config.load(NAME, {**TINY, "devices": devices})
     first, counts = counted_run(monkeypatch, cfg)
     assert counts == {"traces": 1}
-    assert len(entries(store)) == 1  # one entry, loaded onto each device
+    assert len(entries(store)) == devices  # one entry per device
     second, counts = counted_run(monkeypatch, cfg)
     assert counts == {"hits": devices}  # loaded, not traced
     assert same_results(first, second)
@@ -87,17 +90,42 @@ def test_a_run_with_progress_reports_is_stored_too(store, monkeypatch):
     assert same_results(first, second)
 
 
-def test_a_damaged_entry_is_compiled_again_and_replaced(store, monkeypatch):
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda b: b"not an entry",
+        lambda b: b[: len(b) // 2],  # truncated
+        lambda b: b[:-100] + bytes([b[-100] ^ 1]) + b[-99:],  # one flipped bit
+        lambda b: b"0" * 64 + b[64:],  # another checksum
+    ],
+)
+def test_a_damaged_entry_is_compiled_again_and_replaced(store, monkeypatch, capsys, damage):
     cfg = config.load(NAME, {**TINY, "devices": 1})
     first, _ = counted_run(monkeypatch, cfg)
     (entry,) = entries(store)
-    entry.write_bytes(b"not a pickle")
+    entry.write_bytes(damage(entry.read_bytes()))
+    capsys.readouterr()
     second, counts = counted_run(monkeypatch, cfg)
     assert counts == {"traces": 1}
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("vgbp: warning: compiled-program store entry")
     assert same_results(first, second)
     third, counts = counted_run(monkeypatch, cfg)  # the replaced entry loads
     assert counts == {"hits": 1}
     assert same_results(first, third)
+    assert capsys.readouterr().err == ""
+
+
+def test_the_checksum_is_checked_before_anything_is_unpickled(tmp_path):
+    path = tmp_path / "entry.xla"
+    executables.write_entry(path, b"payload")
+    assert executables.read_entry(path) == b"payload"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 1
+    path.write_bytes(bytes(data))
+    with pytest.raises(executables.Damaged):
+        executables.read_entry(path)
+    assert executables.read_entry(tmp_path / "none.xla") is None
 
 
 def test_other_static_settings_get_an_entry_of_their_own(store, monkeypatch):
@@ -117,9 +145,9 @@ def test_only_unused_folders_of_other_source_versions_are_removed(store, monkeyp
     folders = {name: store / name for name in ("0123456789abcdef", "fedcba9876543210", "notes")}
     for name, folder in folders.items():
         folder.mkdir(parents=True)
-        (folder / "x.pkl").write_bytes(b"entry")
+        (folder / "x.xla").write_bytes(b"entry")
         if name != "fedcba9876543210":
-            for p in (folder / "x.pkl", folder):
+            for p in (folder / "x.xla", folder):
                 os.utime(p, (old, old))
     counted_run(monkeypatch, config.load(NAME, {**TINY, "devices": 1}))
     assert not folders["0123456789abcdef"].exists()
@@ -127,61 +155,101 @@ def test_only_unused_folders_of_other_source_versions_are_removed(store, monkeyp
     assert executables.source_hash() in {p.parent.name for p in entries(store)}
 
 
-def test_the_key_tells_programs_apart():
-    """Another recipe, input shape, dtype or JAX setting: another key. The device a share is on,
-    and how many equal shares there are, do not change the program of a share."""
-    devices = jax.devices()
+def test_the_key_tells_programs_apart(monkeypatch):
+    """Another recipe, input shape, dtype, JAX setting, XLA flag, device or version of a traced
+    dependency: another key. A copy of the inputs, placed or not: the same key."""
+    d0, d_last = jax.devices()[0], jax.devices()[-1]
     x, y = np.zeros((2, 3), np.float32), np.zeros((4, 3), np.float32)
-    base = executables._key("a", [(x,)])
-    same = [
-        executables._key("a", [(x.copy(),)]),
-        executables._key("a", [(jax.device_put(x, devices[0]),)]),
-        executables._key("a", [(x,), (x,)]),
-        executables._key("a", [(jax.device_put(x, devices[-1]),)]),
-    ]
-    assert set(same) == {base}
+    base = executables._key("a", (x,), d0)
+    assert executables._key("a", (x.copy(),), d0) == base
+    assert executables._key("a", (jax.device_put(x, d0),), d0) == base
     others = [
-        executables._key("b", [(x,)]),
-        executables._key("a", [(y,)]),
-        executables._key("a", [(x.astype(np.int32),)]),
-        executables._key("a", [(x,), (y,)]),
+        executables._key("b", (x,), d0),
+        executables._key("a", (y,), d0),
+        executables._key("a", (x.astype(np.int32),), d0),
     ]
+    if d_last != d0:
+        others.append(executables._key("a", (x,), d_last))
     with jax.enable_x64(True):
-        others.append(executables._key("a", [(x,)]))
+        others.append(executables._key("a", (x,), d0))
     with jax.threefry_partitionable(False):
-        others.append(executables._key("a", [(x,)]))
+        others.append(executables._key("a", (x,), d0))
+    with monkeypatch.context() as m:
+        m.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
+        others.append(executables._key("a", (x,), d0))
+    with monkeypatch.context() as m:
+        deps = executables.dependencies()
+        m.setattr(executables, "dependencies", lambda: [*deps[:-1], ["optax", "0.0.1", "x"]])
+        others.append(executables._key("a", (x,), d0))
     assert len({base, *others}) == len(others) + 1
 
 
-def test_a_run_on_one_device_loads_the_entry_of_a_run_on_two(store, monkeypatch):
-    """One seed on one device is one share of a micro-batch, as each device's share of a
-    two-device run of two seeds is: the same program, loaded from that run's entry (no trace),
-    and the seed's numbers are the same."""
-    if len(jax.devices()) < 2:
-        pytest.skip("needs two devices")
-    two, counts = counted_run(monkeypatch, config.load(NAME, {**TINY, "devices": 2}))
+def test_every_traced_dependency_is_fingerprinted():
+    """Each of jax, jaxlib, numpy, optax, ml_dtypes, opt_einsum with its version and a hash of
+    its installation record; the Python version too."""
+    python, *deps = executables.dependencies()
+    assert python == sys.version
+    assert [d[0] for d in deps] == list(executables.TRACED)
+    for name, version, digest in deps:
+        assert version == importlib.metadata.version(name)
+        assert len(digest) == 16
+
+
+def test_a_changed_installation_changes_the_fingerprint(monkeypatch, tmp_path):
+    """A reinstalled optax with another record (another file content), or a development checkout
+    (no record of its sources) whose file changed: another fingerprint."""
+    real = importlib.metadata.distribution("optax")
+    record = real.read_text("RECORD")
+
+    class Dist:
+        version = real.version
+
+        def __init__(self, text):
+            self.text = text
+
+        def read_text(self, name):
+            return self.text
+
+    installed = executables._fingerprint("optax")
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: Dist(record))
+    assert executables._fingerprint("optax") == installed
+    changed = record.replace("optax/__init__.py,sha256=", "optax/__init__.py,sha256=X", 1)
+    assert changed != record
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: Dist(changed))
+    assert executables._fingerprint("optax") != installed
+
+    package = tmp_path / "devpkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("x = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: Dist("devpkg.pth,,\n"))
+    before = executables._fingerprint("devpkg")
+    (package / "__init__.py").write_text("x = 22\n")
+    assert executables._fingerprint("devpkg") != before
+
+
+def test_a_run_after_a_dependency_changed_compiles_again(store, monkeypatch):
+    """What the user found: a changed optax must not get the old program from the store."""
+    cfg = config.load(NAME, {**TINY, "devices": 1})
+    counted_run(monkeypatch, cfg)
+    deps = executables.dependencies()
+    monkeypatch.setattr(executables, "dependencies", lambda: [*deps[:-1], ["optax", "9", "x"]])
+    _, counts = counted_run(monkeypatch, cfg)
     assert counts == {"traces": 1}
-    alone, counts = counted_run(monkeypatch, config.load(NAME, {**TINY, "seeds": 1, "seed": 1}))
-    assert counts == {"hits": 1}
-    assert len(entries(store)) == 1
-    np.testing.assert_array_equal(alone.returns[0], two.returns[1])
+    assert len(entries(store)) == 2
 
 
 def test_a_program_that_cannot_be_stored_still_runs(store):
-    """A debug callback cannot be serialised: the program runs, nothing is kept, no error, and
-    JAX's own cache is switched back on afterwards."""
+    """A debug callback cannot be serialised: the program runs, nothing is kept, no error."""
 
     def f(x):
         jax.debug.print("x = {}", x)
         return x + 1.0
 
     parts = [(np.ones(2, np.float32),)]
-    (exe,) = executables.compile_all(
-        lambda: [jax.jit(f).lower(*parts[0]).compile()], parts, "debug-print"
-    )
+    (exe,) = executables.compile_all(jax.jit(f), parts, "debug-print")
     np.testing.assert_array_equal(exe(*parts[0]), [2.0, 2.0])
     assert entries(store) == []
-    assert jax.config.jax_enable_compilation_cache
 
 
 def test_the_evaluation_is_stored_too(store):
@@ -217,57 +285,23 @@ def test_a_new_process_loads_the_stored_program(tmp_path):
         assert proc.returncode == 0, proc.stderr
         with xr.open_dataset(out / "results.nc") as ds:
             outs.append(ds.load())
-        stamps.append({p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.pkl")})
-    assert len(stamps[0]) == 2  # the run and the evaluation program, each for both devices
+        stamps.append({p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.xla")})
+    assert len(stamps[0]) == 4  # the run and the evaluation program, for each of both devices
     assert stamps[1] == stamps[0]
     xr.testing.assert_identical(outs[1], outs[0])  # returns, policy maps, greedy trials
 
 
-def test_a_replicated_program_runs_on_its_device_and_computes_what_its_own_compilation_does():
-    """``replicate`` copies the executable compiled for one device onto another without
-    compiling: the copy runs there (XLA's device assignment moved too) and its results are
-    bitwise those of a compilation for that device."""
-    if len(jax.devices()) < 2:
-        pytest.skip("needs two devices")
-    d0, d1 = jax.devices()[:2]
-
-    def step(c, _):
-        return jnp.tanh(c @ c.T) + jnp.linalg.inv(c + 3.0), None  # a LAPACK call inside
-
-    def f(x):
-        return jax.lax.scan(step, x, None, 5)[0]
-
-    x = np.random.default_rng(0).random((16, 16), np.float32)
-    x0, x1 = jax.device_put(x, d0), jax.device_put(x, d1)
-    compiled0 = jax.jit(f).lower(x0).compile()
-    (copy,) = executables.replicate(compiled0, [d1])
-    out = copy(x1)
-    assert out.devices() == {d1}
-    np.testing.assert_array_equal(out, jax.jit(f).lower(x1).compile()(x1))
-    np.testing.assert_array_equal(out, compiled0(x0))
-    with pytest.raises(Exception, match="device"):
-        copy(x0)  # the copy belongs to its device only
-
-
-@pytest.mark.parametrize("where", ["copy probe", "stored entry"])
-def test_a_sigterm_inside_a_fallback_is_not_swallowed(store, monkeypatch, where):
+def test_a_sigterm_inside_a_fallback_is_not_swallowed(store, monkeypatch):
     """The command line's SIGTERM handler raises ``cli.Terminated`` wherever the main thread is.
-    The fallbacks that turn a failed copy or an unreadable entry into a compilation must let it
-    through, or the run goes on to the end and leaves with status 0 (measured in CI: the signal
-    arrived while the copy was probed)."""
+    The fallback that turns an unreadable entry into a compilation must let it through, or the
+    run goes on to the end and leaves with status 0 (measured in CI)."""
     from vgbp_jax import cli
 
     def terminated(*args):
         raise cli.Terminated
 
-    device = jax.devices()[0]
-    if where == "copy probe":
-        monkeypatch.setattr(executables, "_onto", terminated)
-        with pytest.raises(cli.Terminated):
-            executables._copies_run.__wrapped__(device, device)
-    else:
-        cfg = config.load(NAME, {**TINY, "devices": 1})
-        experiment.run(cfg)  # writes the entry
-        monkeypatch.setattr(executables, "_load", terminated)
-        with pytest.raises(cli.Terminated):
-            experiment.run(cfg)
+    cfg = config.load(NAME, {**TINY, "devices": 1})
+    experiment.run(cfg)  # writes the entry
+    monkeypatch.setattr(executables, "read_entry", terminated)
+    with pytest.raises(cli.Terminated):
+        experiment.run(cfg)

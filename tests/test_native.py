@@ -236,7 +236,8 @@ def test_disabled_by_the_environment(monkeypatch):
 
 def test_the_store_keys_programs_by_the_selection(monkeypatch):
     """A stored executable that calls the kernel must not be loaded where top_k is traced."""
-    with_kernel = executables._key("recipe", [np.zeros(3, np.float32)])
+    device = jax.devices()[0]
+    with_kernel = executables._key("recipe", (np.zeros(3, np.float32),), device)
     other = not native.available()
     monkeypatch.setattr(native, "available", lambda: other)
-    assert executables._key("recipe", [np.zeros(3, np.float32)]) != with_kernel
+    assert executables._key("recipe", (np.zeros(3, np.float32),), device) != with_kernel

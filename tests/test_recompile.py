@@ -101,55 +101,21 @@ def _leaf_names(tree) -> list[str]:
 
 @pytest.mark.parametrize("devices", [1, 2])
 def test_one_run_traces_and_compiles_the_program_once(monkeypatch, devices):
-    """One trace of the program and one XLA compile, for any number of devices: each device runs
-    its own copy of the single-device program, compiled for the first and copied onto the others
-    (``executables.replicate``). With JAX's persistent cache off, as inside the store (an earlier
-    in-process ``vgbp run`` of the session may have switched that cache on)."""
+    """One trace of the program, for any number of devices, and one XLA compile per device: each
+    device runs its own compilation of the single-device program; they are lowered one after
+    another, so the later ones reuse the first's trace (lowered in two threads at once, both
+    traced)."""
     cfg = config.load(NAME, {**TINY, "devices": devices})
     monkeypatch.setattr(executables, "_root", None)  # no store (an earlier test may have one on)
-    with executables._without_jax_cache(), counting(monkeypatch) as counts:
+    with counting(monkeypatch) as counts:
         res = experiment.run(cfg)
     assert np.all(np.isfinite(res.returns))
     assert dict(counts) == {
         "program traces": 1,
         "trial traces": 1,
         "jit traces": 1,
-        "xla compiles": 1,
+        "xla compiles": devices,
     }
-
-
-def test_with_jax_cache_each_device_compiles_but_the_trace_is_shared(monkeypatch, tmp_path):
-    """Where JAX's own cache may supply an executable (which cannot be copied), each device's
-    copy is compiled; the copies are lowered one after another, so the second reuses the first's
-    trace (lowered at once, in two threads, both traced)."""
-    cfg = config.load(NAME, {**TINY, "devices": 2})
-    monkeypatch.setattr(executables, "_root", None)
-    with jax_cache(tmp_path), counting(monkeypatch) as counts:  # an empty cache: compiled
-        assert executables.jax_cache_in_use()
-        experiment.run(cfg)
-    assert dict(counts) == {
-        "program traces": 1,
-        "trial traces": 1,
-        "jit traces": 1,
-        "xla compiles": 2,
-    }
-
-
-@contextlib.contextmanager
-def jax_cache(path):
-    """JAX's persistent cache on, in ``path``, inside; the settings restored afterwards."""
-    from jax.experimental.compilation_cache import compilation_cache
-
-    was = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_enable_compilation_cache", True)
-    compilation_cache.reset_cache()
-    try:
-        yield
-    finally:
-        jax.config.update("jax_compilation_cache_dir", was[0])
-        jax.config.update("jax_enable_compilation_cache", was[1])
-        compilation_cache.reset_cache()
 
 
 def _tiny() -> tuple[dict, dict]:
@@ -212,18 +178,3 @@ def test_hyperparameter_leaves_are_strong_float32_and_int32():
         if getattr(a, "weak_type", False)
     ]
     assert not out_weak, f"weakly typed program outputs (final state leaves): {out_weak}"
-
-
-def test_where_a_copy_would_not_run_each_device_compiles(monkeypatch):
-    """If this JAX could not move a copied executable to another device (the launch probe of
-    ``executables._copies_run`` fails), ``replicate`` refuses and each device compiles its own:
-    two compiles, the same numbers as the copy gives."""
-    cfg = config.load(NAME, {**TINY, "devices": 2})
-    monkeypatch.setattr(executables, "_root", None)
-    with executables._without_jax_cache():
-        copied = experiment.run(cfg)
-        monkeypatch.setattr(executables, "_copies_run", lambda source, target: False)
-        with counting(monkeypatch) as counts:
-            compiled = experiment.run(cfg)
-    assert counts["xla compiles"] == 2
-    np.testing.assert_array_equal(copied.returns, compiled.returns)

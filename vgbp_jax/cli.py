@@ -441,14 +441,15 @@ def cache_dir() -> Path:
 
 
 def enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, so a second run of the same program skips compiling,
-    and the store of whole compiled programs (``executables``), so that it skips tracing too."""
+    """The store of compiled programs (``executables``), so that a second run of the same program
+    skips tracing, lowering and compiling. JAX's own persistent cache stays off: the store holds
+    every program worth keeping, and an executable that XLA:CPU loaded from JAX's cache cannot
+    be serialised into the store (its kernels are missing when the copy runs)."""
     import jax
 
     from vgbp_jax import executables
 
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_enable_compilation_cache", False)
     executables.enable(cache_dir() / "executables")
 
 

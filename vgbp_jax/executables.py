@@ -1,26 +1,33 @@
-"""A store of compiled programs on disk, so a repeated run skips tracing and lowering as well.
+"""A store of compiled programs on disk, so that a repeated run skips tracing, lowering and
+compiling, and never serves a stale or damaged program.
 
-JAX's persistent compilation cache skips XLA's compilation, but it finds a program by the hash of
-its lowered module, so every run still traces and lowers the program first: 0.7 s of a warm
-``vgbp run pendulum-vgbp-lstd``, and 0.3 s more for its evaluation program (measured). This store
-finds a program by what built it instead: a description of the program from the caller (its
-static settings), the shapes and dtypes of one device's share of its inputs (not the devices,
-nor how many share the runs), the JAX version and flags, and a hash of this package's source,
-and keeps the serialised executable
-(``jax.experimental.serialize_executable``) with the pytree structures of its inputs and outputs.
+Why a store of our own: a warm ``vgbp run pendulum-vgbp-lstd`` (20 seeds x 200 trials, two host
+devices) spent 0.3-0.5 s getting its programs from this store, against 2.3-2.4 s from JAX's
+persistent compilation cache alone, which traces and lowers every program before it can look
+it up (measured; docs/caches.md). ``jax.export`` would skip the tracing but not the lowering
+and loading of each device's program, and serialises only pytrees of registered types.
 
-Only programs without host callbacks can be kept (a callback is a Python object inside the
-executable); the project builds none (a run's progress is reported between chunks of trials,
-see ``experiment.run_batch``). An executable that XLA:CPU loaded
-from JAX's cache cannot be serialised again (its kernels are missing when the copy runs: measured,
-"Function ... not found"), so a program that is not in the store yet is compiled with JAX's cache
-switched off. A store entry that cannot be read or loaded is compiled again and replaced; a
-program that cannot be stored (a debug callback inside, a full disk) just runs. Folders of other
-versions of the package's source that nothing wrote for a week are removed when a new entry is
-written.
+Each entry is one device's executable, serialised with the public
+``jax.experimental.serialize_executable``, and found by everything that can change the program:
+
+* the caller's description of it (``recipe``: its static settings) and the shapes and dtypes of
+  its inputs;
+* a hash of this package's source (``source_hash``), and of each traced dependency (jax, jaxlib,
+  numpy, optax, ml_dtypes, opt_einsum): its version and a hash of the content hashes that its
+  installation recorded, or of its sources' names, sizes and times where it is a development
+  checkout (``dependencies``); the Python version;
+* JAX's settings (x64, PRNG, precision, ...), ``XLA_FLAGS``, the backend, the device, the
+  processor (``machine``), and which k-NN selection the programs call (``native``).
+
+An entry is written whole (a temporary file renamed) with the sha256 of its content in its first
+line; the sha256 is checked before anything of the entry is unpickled or loaded, so a damaged
+entry (a flipped bit, a truncated file) is compiled again and replaced, with one warning line on
+stderr, never loaded. JAX's own persistent cache is not used: it would only duplicate the store,
+and its zstd-compressed entries (Python 3.14, or with ``zstandard`` installed) carry no checksum.
 
 The entries are pickles: load only a store you wrote yourself (the default is under the user's
-cache directory, like JAX's cache).
+cache directory). Folders of other versions of the package's source that nothing wrote for a
+week are removed when a new entry is written.
 """
 
 from __future__ import annotations
@@ -29,14 +36,14 @@ import concurrent.futures
 import contextlib
 import functools
 import hashlib
-import io
+import importlib.metadata
 import json
 import os
 import pickle
 import platform
 import re
 import shutil
-import tempfile
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -44,13 +51,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import jaxlib
 import numpy as np
-from jax._src.lib import xla_client
 from jax.experimental import serialize_executable
-from jax.experimental.compilation_cache import compilation_cache
 
-from vgbp_jax import native
+from vgbp_jax import files, native
 
 HIT_EVENT = "/vgbp/executable_store/hits"  # a jax.monitoring event per executable loaded
 
@@ -85,9 +89,40 @@ def source_hash() -> str:
     return h.hexdigest()[:16]
 
 
+# The distributions whose code runs while a program is traced and lowered.
+TRACED = ("jax", "jaxlib", "numpy", "optax", "ml_dtypes", "opt_einsum")
+
+
+@functools.cache
+def dependencies() -> list:
+    """Python's version and a fingerprint of each of ``TRACED``: any reinstallation, upgrade or
+    edit of a development checkout changes it."""
+    return [sys.version, *(_fingerprint(name) for name in TRACED)]
+
+
+def _fingerprint(name: str) -> list:
+    """A distribution's version and the hash of its installation record (RECORD: a sha256 per
+    installed file, so a content hash, read in a millisecond). A development (editable) install
+    records no sources: there the names, sizes and modification times of its package's files
+    are hashed instead."""
+    try:
+        dist = importlib.metadata.distribution(name)
+    except importlib.metadata.PackageNotFoundError:
+        return [name, None]
+    record = dist.read_text("RECORD") or ""
+    h = hashlib.sha256(record.encode())
+    if f"{name}/__init__.py" not in record:
+        with contextlib.suppress(Exception):
+            module = __import__(name)
+            root = Path(module.__file__).parent
+            for path in sorted(root.rglob("*")):
+                st = path.stat()
+                h.update(f"{path.relative_to(root)} {st.st_size} {st.st_mtime_ns}\n".encode())
+    return [name, dist.version, h.hexdigest()[:16]]
+
+
 def _signature(args: Any) -> list:
-    """The inputs as the executable sees them: tree structure, shapes and dtypes. Not their
-    device: an entry is loaded onto whichever device each share is on."""
+    """The inputs as the executable sees them: tree structure, shapes and dtypes."""
     leaves, tree = jax.tree.flatten(args)
     dtypes = [x.dtype if hasattr(x, "dtype") else np.result_type(x) for x in leaves]
     avals = [(list(np.shape(x)), str(t)) for x, t in zip(leaves, dtypes, strict=True)]
@@ -117,22 +152,16 @@ def machine() -> list:
     return [platform.machine(), platform.processor(), flags]
 
 
-def _key(recipe: str, parts: Sequence[Any]) -> str:
-    backend = jax.devices()[0]
+def _key(recipe: str, part: Any, device) -> str:
+    """The store's name for the program ``recipe`` of inputs like ``part`` on ``device``."""
     described = {
         "recipe": recipe,
-        # The distinct share signatures (one: the shares are equal), not one per share: the
-        # program of a share does not depend on how many there are, so 10 seeds on one device
-        # load the entry of 20 seeds on two.
-        "inputs": sorted({json.dumps(_signature(p)) for p in parts}),
-        "jax": [jax.__version__, jaxlib.__version__],
+        "inputs": _signature(part),
+        "dependencies": dependencies(),
         "settings": _jax_settings(),
-        "platform": [
-            backend.platform,
-            backend.device_kind,
-            backend.client.platform_version,
-            len(jax.devices()),
-        ],
+        "platform": [device.platform, device.device_kind, device.client.platform_version],
+        "device": device.id,  # an executable runs on the device it was compiled for
+        "devices": len(jax.devices()),
         "machine": machine(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         # Which k-NN selection the program calls; computing it registers the compiled one, which
@@ -140,19 +169,6 @@ def _key(recipe: str, parts: Sequence[Any]) -> str:
         "native": native.available(),
     }
     return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:32]
-
-
-@contextlib.contextmanager
-def _without_jax_cache():
-    """JAX's persistent cache off for the compiles inside (see the module docstring)."""
-    was = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()  # JAX decides once whether to use its cache: ask again
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_compilation_cache", was)
-        compilation_cache.reset_cache()
 
 
 @functools.cache
@@ -165,93 +181,55 @@ def _prepare_kernels() -> None:
     jax.jit(jnp.linalg.solve).lower(one, one)
 
 
-class _OntoDevice(serialize_executable._JaxPjrtUnpickler):
-    """Unpickles a serialised single-device executable onto ``device``, whichever device it was
-    compiled for: its shardings name ``device``, and XLA's device assignment is replaced too (a
-    copy with the compiled one was refused at launch: "replica is assigned to device cpu:0")."""
-
-    def __init__(self, file, device):
-        super().__init__(file, device.client, [device])
-        self.device = device
-
-    def persistent_load(self, pid):
-        if pid[0] == "device":
-            return self.device
-        if pid[0] == "exec":
-            options = xla_client.CompileOptions()
-            options.device_assignment = xla_client.DeviceAssignment.create(
-                np.array([[self.device.id]])
-            )
-            return self.backend.deserialize_executable(
-                pid[1], executable_devices=self.execution_devices, compile_options=options
-            )
-        return super().persistent_load(pid)
+class Damaged(Exception):
+    """A store entry whose content does not match its checksum."""
 
 
-def _onto(serialised: tuple, device) -> jax.stages.Compiled:
-    """A serialised executable (the triple ``serialize_executable.serialize`` gives), loaded on
-    ``device``."""
-    _prepare_kernels()
-    blob, in_tree, out_tree = serialised
-    unloaded, args_info, no_kwargs = _OntoDevice(io.BytesIO(blob), device).load()
-    return jax.stages.Compiled(
-        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
-    )
-
-
-@functools.cache
-def _copies_run(source, target) -> bool:
-    """Whether this JAX moves a copy of an executable from device ``source`` onto device
-    ``target``: a tiny program's copy is launched there once per process. A JAX that ignored the
-    new device assignment would load the copy without complaint and refuse it only at its
-    launch ("replica is assigned to device cpu:0": measured), too late to compile instead; its
-    ``local_devices()`` names the new device either way."""
+def read_entry(path: Path) -> bytes | None:
+    """The content of entry ``path``, its checksum verified; None if there is no entry. Raises
+    ``Damaged`` if the content does not match."""
     try:
-        probe = jax.jit(lambda x: x + 1.0).lower(jax.device_put(np.zeros(2, np.float32), source))
-        copy = _onto(serialize_executable.serialize(probe.compile()), target)
-        out = copy(jax.device_put(np.zeros(2, np.float32), target))
-        return out.devices() == {target} and np.array_equal(np.asarray(out), [1.0, 1.0])
-    except Exception:
-        return False
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    digest, _, payload = data.partition(b"\n")
+    if hashlib.sha256(payload).hexdigest().encode() != digest:
+        raise Damaged(f"{path}: its checksum does not match its content")
+    return payload
 
 
-def replicate(compiled: jax.stages.Compiled, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
-    """Copies of a freshly compiled single-device executable for other ``devices``, without
-    compiling again: the machine code is the same for every host device, so a copy computes
-    bitwise what a compilation for its device does (tested), and a two-device run compiles
-    once instead of twice. Not for an executable loaded from JAX's persistent cache (see the
-    module docstring: its copies lack their kernels). Raises where this JAX cannot move a copy
-    (``_copies_run``), so that the caller compiles instead."""
-    (source,) = compiled._executable.xla_executable.local_devices()
-    devices = list(devices)
-    if not all(_copies_run(source, d) for d in devices):
-        raise RuntimeError("this JAX does not move a copied executable to another device")
-    serialised = serialize_executable.serialize(compiled)
-    return _onto_each(serialised, devices)
+def write_entry(path: Path, payload: bytes) -> None:
+    """Write ``payload`` to ``path`` with its sha256, whole or not at all (a concurrent reader
+    never sees half an entry)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    digest = hashlib.sha256(payload).hexdigest().encode()
+    files.atomic_write(path, lambda tmp: tmp.write_bytes(digest + b"\n" + payload))
 
 
-def _onto_each(serialised: tuple, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
-    """``_onto`` for each of ``devices``, concurrently: XLA deserialises outside the GIL (two
-    devices: 0.20-0.29 s against 0.29-0.45 s one after the other, measured for VGBP-LSTD)."""
-    _prepare_kernels()  # here, not in two threads at once
-    if len(devices) == 1:
-        return [_onto(serialised, devices[0])]
-    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
-        return list(pool.map(functools.partial(_onto, serialised), devices))
+def warn(message: str) -> None:
+    """One line on stderr: the caches repair themselves, the user should still hear of it."""
+    print(f"vgbp: warning: {message}", file=sys.stderr, flush=True)
 
 
-def jax_cache_in_use() -> bool:
-    """Whether JAX's persistent cache may have supplied a compilation."""
-    cfg = jax.config
-    return bool(cfg.jax_enable_compilation_cache and cfg.jax_compilation_cache_dir)
-
-
-def _load(path: Path, devices: Sequence[Any]) -> list[jax.stages.Compiled]:
-    with path.open("rb") as f:
-        return _onto_each(pickle.load(f), devices)
+def _load(path: Path, device) -> jax.stages.Compiled | None:
+    """The executable kept at ``path`` loaded onto ``device``; None if there is none or it is
+    damaged (then said in one line, and compiled again by the caller)."""
+    try:
+        payload = read_entry(path)
+        if payload is None:
+            return None
+        blob, in_tree, out_tree = pickle.loads(payload)
+        return serialize_executable.deserialize_and_load(
+            blob, in_tree, out_tree, backend=device.client, execution_devices=[device]
+        )
+    except Exception as exc:  # damaged, or written by an incompatible build: compile again
+        warn(f"compiled-program store entry unusable, compiling it again ({exc})")
+        return None
 
 
 STALE_DAYS = 7  # a folder of another source version unused this long is removed
+_SOURCE_NAME = re.compile(r"[0-9a-f]{16}")
+SUFFIX = ".xla"
 
 
 def _remove_stale(root: Path, current: Path) -> None:
@@ -262,27 +240,20 @@ def _remove_stale(root: Path, current: Path) -> None:
     for old in root.iterdir():
         if old == current or not old.is_dir() or not _SOURCE_NAME.fullmatch(old.name):
             continue
-        files = list(old.iterdir())
-        ours = all(f.suffix == ".pkl" or f.name.startswith(".tmp-") for f in files)
-        if ours and all(f.stat().st_mtime < cutoff for f in [old, *files]):
+        entries = list(old.iterdir())
+        ours = all(f.suffix in (SUFFIX, ".pkl") or ".tmp-" in f.name for f in entries)
+        if ours and all(f.stat().st_mtime < cutoff for f in [old, *entries]):
             shutil.rmtree(old, ignore_errors=True)
 
 
-_SOURCE_NAME = re.compile(r"[0-9a-f]{16}")
-
-
 def _save(path: Path, compiled: jax.stages.Compiled) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale(path.parent.parent, path.parent)
-    data = pickle.dumps(serialize_executable.serialize(compiled))
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)  # whole or not at all: a concurrent reader never sees half an entry
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Keep ``compiled`` at ``path``; a program that cannot be kept (a host callback inside, a
+    full disk, no access) just runs."""
+    with contextlib.suppress(Exception):
+        payload = pickle.dumps(serialize_executable.serialize(compiled))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale(path.parent.parent, path.parent)
+        write_entry(path, payload)
 
 
 def device_of(part: Any):
@@ -294,32 +265,40 @@ def device_of(part: Any):
     return device
 
 
+def _concurrently(function: Callable, items: Sequence) -> list:
+    """``function`` of each item, in threads: XLA compiles and deserialises outside the GIL."""
+    if len(items) == 1:
+        return [function(items[0])]
+    with concurrent.futures.ThreadPoolExecutor(len(items)) as pool:
+        return list(pool.map(function, items))
+
+
+def compile_fresh(fn: Callable, parts: Sequence[Any]) -> list[jax.stages.Compiled]:
+    """The jitted ``fn`` compiled for each device share: lowered one after another (the later
+    ones reuse the first's trace), compiled concurrently."""
+    lowered = [fn.lower(*part) for part in parts]
+    return _concurrently(lambda low: low.compile(), lowered)
+
+
 def compile_all(
-    compile_fresh: Callable[[], list[jax.stages.Compiled]],
-    parts: Sequence[Any],
-    recipe: str | None,
+    fn: Callable, parts: Sequence[Any], recipe: str | None
 ) -> list[jax.stages.Compiled]:
-    """One executable per device share ``parts`` (each on one device): from the store if it has
-    it, else ``compile_fresh()``, kept in the store. ``recipe`` describes the program to the
-    store (``None``: it cannot be kept, compile as usual). One entry serves every device: it is
-    loaded onto each share's device."""
+    """One executable of the jitted ``fn`` per device share ``parts`` (each on one device): from
+    the store where it has it, else compiled and kept. ``recipe`` describes the program to the
+    store (``None``: it cannot be kept, compile as usual)."""
     if _root is None or recipe is None:
-        return compile_fresh()
-    path = None
-    try:
-        path = _root / source_hash() / f"{_key(recipe, parts)}.pkl"
-        if path.is_file():
-            loaded = _load(path, [device_of(part) for part in parts])
-            for _ in loaded:
-                jax.monitoring.record_event(HIT_EVENT)
-            return loaded
-    except Exception:  # unreadable, from an incompatible build, no access: compile it again
-        pass
-    with _without_jax_cache():
-        compiled = compile_fresh()
-    try:
-        if path is not None:
-            _save(path, compiled[0])
-    except Exception:  # not serialisable (a debug callback), disk full, no access: not kept
-        pass
-    return compiled
+        return compile_fresh(fn, parts)
+    devices = [device_of(part) for part in parts]
+    folder = _root / source_hash()
+    paths = [folder / f"{_key(recipe, p, d)}{SUFFIX}" for p, d in zip(parts, devices, strict=True)]
+    _prepare_kernels()  # here, not in two threads at once
+    found = _concurrently(lambda i: _load(paths[i], devices[i]), range(len(parts)))
+    missing = [i for i, c in enumerate(found) if c is None]
+    if missing:
+        fresh = compile_fresh(fn, [parts[i] for i in missing])
+        for i, compiled in zip(missing, fresh, strict=True):
+            found[i] = compiled
+            _save(paths[i], compiled)
+    for _ in range(len(parts) - len(missing)):
+        jax.monitoring.record_event(HIT_EVENT)
+    return found

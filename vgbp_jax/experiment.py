@@ -15,7 +15,6 @@ so its numbers are bitwise the same alone, in a batch, in a sweep or on several 
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
 import dataclasses
 import json
 import time
@@ -427,32 +426,8 @@ def program_recipe(kind: str, static: dict[str, Any]) -> str:
 
 def _compile_each(fn: Callable, parts: list, recipe: str | None = None) -> list:
     """One executable of the jitted ``fn`` per device share, from the store of compiled programs
-    when it has it (``recipe``: see ``executables.compile_all``). A fresh program is compiled
-    once, for the first share's device, and copied to the others (``executables.replicate``):
-    compiling a copy per device, even concurrently, took 8.1 s against 5 s for one (measured,
-    VGBP-LSTD on two devices, cold). Where JAX's cache may have supplied the compilation, which
-    cannot be copied, or this JAX cannot move a copy, each device's copy is compiled,
-    concurrently (XLA compiles outside the GIL)."""
-
-    def concurrently(lowered: list) -> list:
-        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            return list(pool.map(lambda low: low.compile(), lowered))
-
-    def compile_fresh() -> list:
-        # Lowered one after another: the later ones reuse the first's trace (two threads tracing
-        # at once would both trace, under the GIL).
-        first = fn.lower(*parts[0])
-        if len(parts) == 1:
-            return [first.compile()]
-        if executables.jax_cache_in_use():
-            return concurrently([first, *(fn.lower(*part) for part in parts[1:])])
-        compiled = first.compile()
-        with contextlib.suppress(Exception):  # a JAX without these internals: compile each
-            devices = [executables.device_of(part) for part in parts[1:]]
-            return [compiled, *executables.replicate(compiled, devices)]
-        return [compiled, *concurrently([fn.lower(*part) for part in parts[1:]])]
-
-    return executables.compile_all(compile_fresh, parts, recipe)
+    when it has it (``recipe``: see ``executables.compile_all``)."""
+    return executables.compile_all(fn, parts, recipe)
 
 
 def _shares(prog: Program, args: Any, n: int, total: int | None = None) -> list:

@@ -20,13 +20,16 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import fcntl
 import functools
 import hashlib
+import itertools
 import os
 import platform
 import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -100,19 +103,110 @@ STALE_DAYS = 30
 
 def _remove_stale(current: Path) -> None:
     """Libraries of other versions (source, jaxlib, compiler) that were built more than
-    STALE_DAYS ago: an installation that still uses one builds it again (seconds)."""
+    STALE_DAYS ago, with their checksums: an installation that still uses one builds it again
+    (seconds)."""
     cutoff = time.time() - STALE_DAYS * 86400
     for old in current.parent.glob("libvgbp_smallest_k-*.so"):
         with contextlib.suppress(OSError):
             if old != current and old.stat().st_mtime < cutoff:
                 old.unlink()
+                _checksum_file(old).unlink(missing_ok=True)
+
+
+def _checksum_file(library: Path) -> Path:
+    return library.with_name(library.name + ".sha256")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _verified(path: Path, quiet: bool = False) -> bool:
+    """Whether ``path`` is the library that was built and tested there: its sha256 is the one
+    recorded at the build. Checked before the library is loaded, since loading a damaged one
+    can kill the process (a signal, no exception). A mismatch (a flipped bit, a truncated or
+    foreign file, a lost checksum) is said in one line, unless ``quiet``."""
+    checksum = _checksum_file(path)
+    if not (path.exists() or checksum.exists()):
+        return False  # never built here
+    with contextlib.suppress(OSError):
+        if checksum.read_text().strip() == _sha256(path):
+            return True
+    if not quiet:
+        print(
+            f"vgbp: warning: the k-NN kernel {path} does not match its checksum; building it again",
+            file=sys.stderr,
+            flush=True,
+        )
+    return False
+
+
+def _build(compiler: list[str], path: Path) -> None:
+    """Compile, test and install the library at ``path`` with its checksum, one process at a
+    time (the others wait, then find it built). Raises if it cannot be built or fails its
+    test."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if _verified(path, quiet=True):
+            return  # built by another process meanwhile
+        staging = path.with_name(f".staging-{os.getpid()}-{path.name}")
+        try:
+            _compile(compiler, staging)
+            _self_test(staging)
+            digest = _sha256(staging)
+            os.replace(staging, path)
+        finally:
+            staging.unlink(missing_ok=True)
+        files.atomic_write(_checksum_file(path), lambda p: Path(p).write_text(digest + "\n"))
+
+
+def _self_test(path: Path) -> None:
+    """Run ``check`` on a freshly built library in a process of its own, where a crash of the
+    kernel (a miscompiling compiler, an incompatible jaxlib) kills only the test. Raises unless
+    it gives ``lax.top_k``'s indices."""
+    env = {**os.environ, "VGBP_NATIVE": "0", "JAX_PLATFORMS": "cpu"}
+    package_parent = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join([package_parent, *filter(None, [env.get("PYTHONPATH")])])
+    code = "import sys; from vgbp_jax import native; native.check(sys.argv[1])"
+    subprocess.run(
+        [sys.executable, "-c", code, str(path)],
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=300,
+    )
+
+
+def _register(path: Path) -> None:
+    """Load the library and register its kernels with XLA."""
+    lib = ctypes.cdll.LoadLibrary(str(path))
+    for name in _TARGETS.values():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+
+
+def check(path: str | os.PathLike) -> None:
+    """Load the library ``path`` and compare its selection with ``lax.top_k`` on rows with ties,
+    infinities, NaNs and signed zeros, in float32 and float64; exits with status 1 on any
+    difference (run by ``_self_test`` in a process of its own)."""
+    _register(Path(path))
+    jax.config.update("jax_enable_x64", True)
+    rng = np.random.default_rng(0)
+    specials = [0.0, -0.0, np.inf, -np.inf, np.nan, 1.0, 1.0, -2.0]
+    for dtype, (n, k) in itertools.product(_TARGETS, [(2500, 30), (300, 40), (64, 64), (9, 1)]):
+        rows = [rng.standard_normal(n), rng.integers(0, 4, n), rng.choice(specials, n)]
+        x = jnp.asarray(np.stack(rows).astype(dtype))
+        got = jax.jit(functools.partial(_kernel, k=k, target=_TARGETS[dtype]))(x)
+        if not np.array_equal(np.asarray(got), np.asarray(jax.lax.top_k(-x, k)[1])):
+            sys.exit(f"the k-NN kernel differs from lax.top_k (n = {n}, k = {k}, {dtype})")
 
 
 @functools.cache
 def library() -> Path | None:
-    """The compiled kernel, built if needed and registered with XLA; None where it cannot be
-    (``VGBP_NATIVE=0``, Windows, no compiler, a failed build, no cache folder): then
-    ``smallest_k`` is ``lax.top_k``. Never raises: the kernel only makes runs faster."""
+    """The compiled kernel, built (or rebuilt, where it fails its checksum) if needed and
+    registered with XLA; None where it cannot be (``VGBP_NATIVE=0``, Windows, no compiler, a
+    failed build or self-test, no cache folder): then ``smallest_k`` is ``lax.top_k``. Never
+    raises: the kernel only makes runs faster."""
     if os.environ.get("VGBP_NATIVE", "1") == "0" or platform.system() == "Windows":
         return None
     try:
@@ -120,11 +214,9 @@ def library() -> Path | None:
         if compiler is None:
             return None
         path = build_dir() / _library_name(compiler)
-        if not path.exists():
-            _compile(compiler, path)
-        lib = ctypes.cdll.LoadLibrary(str(path))
-        for name in _TARGETS.values():
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+        if not _verified(path):
+            _build(compiler, path)
+        _register(path)
     except Exception:  # any failure (no home folder, a broken compiler): fall back
         return None
     return path
@@ -133,6 +225,16 @@ def library() -> Path | None:
 def available() -> bool:
     """Whether ``smallest_k`` runs the compiled kernel (compiling it on the first call)."""
     return library() is not None
+
+
+def _kernel(x: jax.Array, k: int, target: str) -> jax.Array:
+    """The kernel's selection (registered for the CPU only)."""
+    call = jax.ffi.ffi_call(
+        target,
+        jax.ShapeDtypeStruct((*x.shape[:-1], k), jnp.int32),
+        vmap_method="broadcast_all",  # the kernel takes any leading dimensions as rows
+    )
+    return call(x)
 
 
 def smallest_k(x: jax.Array, k: int) -> jax.Array:
@@ -149,12 +251,8 @@ def smallest_k(x: jax.Array, k: int) -> jax.Array:
 
     if target is None or not available():
         return top_k(x)
-    call = jax.ffi.ffi_call(
-        target,
-        jax.ShapeDtypeStruct((*x.shape[:-1], k), jnp.int32),
-        vmap_method="broadcast_all",  # the kernel takes any leading dimensions as rows
-    )
     # Indices have no derivative; without a tangent the call needs no differentiation rule. The
     # kernel is registered for the CPU only: on whichever platform the program is lowered for
     # (not the default one), another gets top_k; XLA folds the unused branch away.
-    return jax.lax.platform_dependent(jax.lax.stop_gradient(x), cpu=call, default=top_k)
+    kernel = functools.partial(_kernel, k=k, target=target)
+    return jax.lax.platform_dependent(jax.lax.stop_gradient(x), cpu=kernel, default=top_k)
