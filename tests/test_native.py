@@ -193,7 +193,7 @@ def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
     monkeypatch.setenv("VGBP_NATIVE_DIR", str(tmp_path))
     monkeypatch.delenv("VGBP_NATIVE", raising=False)  # so that it tries to build
     assert native.library.__wrapped__() is None  # uncached: the process's own kernel stays
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cxx", "lib"]  # tried, left nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "cxx", "lib"]  # tried, no .so
 
 
 def test_a_new_build_removes_month_old_libraries_of_other_versions(tmp_path):
@@ -241,3 +241,76 @@ def test_the_store_keys_programs_by_the_selection(monkeypatch):
     other = not native.available()
     monkeypatch.setattr(native, "available", lambda: other)
     assert executables._key("recipe", (np.zeros(3, np.float32),), device) != with_kernel
+
+
+@pytest.fixture
+def built(tmp_path):
+    """A copy of this installation's library and its checksum in a folder of its own."""
+    if not native.available():
+        pytest.skip("the kernel could not be compiled")
+    lib = native.library()
+    copy = tmp_path / lib.name
+    shutil.copy(lib, copy)
+    shutil.copy(native._checksum_file(lib), native._checksum_file(copy))
+    return copy
+
+
+def test_a_built_library_is_recorded_with_its_checksum(built):
+    assert native._checksum_file(built).read_text().strip() == native._sha256(built)
+    assert native._verified(built)
+
+
+def _flip(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 1
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "damage",
+    {
+        "flipped bit": _flip,
+        "truncated": lambda p: p.write_bytes(p.read_bytes()[:4096]),
+        "another library": lambda p: p.write_bytes(b"\x7fELF" + bytes(1000)),
+        "checksum changed": lambda p: _flip(native._checksum_file(p)),
+        "checksum lost": lambda p: native._checksum_file(p).unlink(),
+        "library lost": lambda p: p.unlink(),
+    }.values(),
+    ids=[
+        "flipped bit",
+        "truncated",
+        "another library",
+        "checksum changed",
+        "checksum lost",
+        "library lost",
+    ],
+)
+def test_a_damaged_library_is_refused_before_it_is_loaded(built, capsys, damage):
+    """Checked before loading: loading a damaged library can kill the process by a signal."""
+    damage(built)
+    assert not native._verified(built)
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("vgbp: warning: the k-NN kernel") and "building it again" in line
+
+
+def test_a_library_never_built_is_built_without_a_warning(tmp_path, capsys):
+    assert not native._verified(tmp_path / "libvgbp_smallest_k-x.so")
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.skipif(not has_compiler, reason="no C++ compiler")
+def test_a_library_that_fails_its_self_test_is_not_installed(tmp_path):
+    """A "compiler" whose output is no working kernel: the self-test (in a process of its own)
+    fails, and neither the library nor a checksum is left."""
+    fake = tmp_path / "cxx"
+    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n')
+    fake.chmod(0o755)
+    target = tmp_path / "lib" / "libvgbp_smallest_k-x.so"
+    with pytest.raises(native.subprocess.CalledProcessError):
+        native._build([str(fake)], target)
+    assert sorted(p.name for p in target.parent.iterdir()) == [".lock"]
+
+
+@compiled
+def test_the_self_test_passes_for_the_built_library(built):
+    native._self_test(built)  # raises on a difference from lax.top_k or a crash
