@@ -14,6 +14,21 @@ against the FFI headers that jaxlib ships, and kept in the user cache (``$VGBP_N
 compiler and the processor, so a later start only loads it (a few milliseconds). Without a
 compiler, if compiling fails, or with ``VGBP_NATIVE=0`` the selection is ``lax.top_k``: the same
 numbers, only slower.
+
+A library is trusted only as built here: a fresh build is first tested against ``lax.top_k`` in
+a process of its own (``check``: a kernel that crashes kills only that process; a build that
+fails is not installed), then installed with its sha256 beside it (``<library>.sha256``), and
+every start checks that sha256 before it loads the library (loading a damaged one can kill the
+process by a signal, which no exception handler sees). A damaged, truncated or foreign library,
+or a lost checksum, is rebuilt with one warning line on stderr. Builds take a lock in the folder,
+so concurrent processes (test workers) build once.
+
+Why at first use and not at installation: the package is a pure-Python wheel, installable
+without a compiler and without jaxlib's headers at build time (a build backend with a compiled
+extension would need both, and jaxlib in its isolated build environment), and the library must
+match the jaxlib it is loaded into, which an upgrade of jaxlib after installation would break;
+the one-off cost is a few seconds (compile and self-test, docs/caches.md), and the kernel is
+optional (``lax.top_k`` gives the same numbers).
 """
 
 from __future__ import annotations
