@@ -3,7 +3,10 @@ or a truncation of a store entry, of the k-NN kernel library or of its checksum 
 numbers of a run without any cache (``--no-cache``, ``VGBP_NATIVE=0``: the ``lax.top_k``
 reference), bitwise, with one warning line on stderr; never in a death by a signal, never in
 exit 0 with other numbers. JAX's own persistent cache is not used, even where the environment
-names a folder for it, so it has no file to damage."""
+names a folder for it, so it has no file to damage.
+
+Slow (each case is a fresh process, and the fixture compiles twice): the default run checks the
+same refusals in-process (tests/test_executables.py, tests/test_native.py)."""
 
 from __future__ import annotations
 
@@ -16,6 +19,8 @@ import numpy as np
 import pytest
 import xarray as xr
 from clihelp import vgbp_script
+
+pytestmark = pytest.mark.slow
 
 ARGS = ["run", "pendulum-vgbp-lstd", "--seeds", "2", "--trials", "3", "--no-progress", "--force"]
 
@@ -87,11 +92,6 @@ def run_damaged(warm, tmp_path, which: str, how: str) -> None:
         np.testing.assert_array_equal(returns(tmp_path / "again"), reference)
 
 
-def test_a_flipped_bit_in_the_kernel_library_rebuilds_it(warm, tmp_path):
-    run_damaged(warm, tmp_path, "kernel library", "flip")
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("how", ["flip", "truncate"])
 @pytest.mark.parametrize(
     "which", ["largest store entry", "smallest store entry", "kernel library", "kernel checksum"]

@@ -8,12 +8,14 @@ processes: tests/test_caches.py."""
 
 from __future__ import annotations
 
+import ast
 import collections
 import importlib.metadata
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -305,3 +307,70 @@ def test_a_sigterm_inside_a_fallback_is_not_swallowed(store, monkeypatch):
     monkeypatch.setattr(executables, "read_entry", terminated)
     with pytest.raises(cli.Terminated):
         experiment.run(cfg)
+
+
+# Private members of JAX objects the package once used (a compiled program's, the unpickler of
+# serialised executables): found on any object, since what an expression holds is not known here.
+PRIVATE_JAX_ATTRIBUTES = {"_executable", "_unloaded_executable", "_params", "_no_kwargs"}
+PRIVATE_JAX_ATTRIBUTES |= {"_JaxPjrtUnpickler", "_JaxPjrtPickler", "_xla", "_jax"}
+
+
+def private_jax_uses(source: str) -> list[str]:
+    """Imports of private JAX or jaxlib modules or names (a component starting with ``_``), and
+    private attributes of JAX modules or objects, in Python ``source``."""
+    found, jax_names = [], {"jax", "jaxlib"}
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] in jax_names:
+                    jax_names.add((alias.asname or alias.name).split(".")[0])
+                    if any(part.startswith("_") for part in alias.name.split(".")):
+                        found.append(f"line {node.lineno}: import {alias.name}")
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] in jax_names:
+            parts = [*node.module.split("."), *(a.name for a in node.names)]
+            if any(p.startswith("_") and not p.startswith("__") for p in parts):
+                found.append(f"line {node.lineno}: from {node.module} import ...")
+            jax_names.update(a.asname or a.name for a in node.names)
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute) or not node.attr.startswith("_"):
+            continue
+        if node.attr.startswith("__"):
+            continue
+        base = node.value
+        while isinstance(base, ast.Attribute):
+            base = base.value
+        on_jax = isinstance(base, ast.Name) and base.id in jax_names
+        if on_jax or node.attr in PRIVATE_JAX_ATTRIBUTES:
+            found.append(f"line {node.lineno}: .{node.attr}")
+    return found
+
+
+def test_the_package_uses_no_private_jax_api():
+    package = Path(executables.__file__).parent
+    uses = {
+        str(path.relative_to(package)): private_jax_uses(path.read_text())
+        for path in sorted(package.rglob("*.py"))
+    }
+    assert {path: found for path, found in uses.items() if found} == {}
+
+
+@pytest.mark.parametrize(
+    "source",
+    [
+        "from jax._src.lib import xla_client",
+        "import jax._src.config",
+        "import jaxlib._jax as j",
+        "from jax.experimental import serialize_executable as s\ns._JaxPjrtUnpickler",
+        "def f(compiled):\n    return compiled._executable",
+        "import jax\njax.config._value_holders",
+        "from jax import _src",
+    ],
+)
+def test_the_scan_finds_private_uses(source):
+    assert private_jax_uses(source)
+
+
+def test_the_scan_leaves_public_uses_alone():
+    source = "import jax\nfrom jax.experimental import serialize_executable\nself._root = 1\n"
+    assert private_jax_uses(source + "x = jax.numpy.zeros(3).__array__()\n") == []
