@@ -5,10 +5,10 @@ What is measured, and why:
 * **Every shipped experiment** (each ``sweeps/*.toml`` that is a single experiment: it has an
   ``algorithm`` key and validates as one) at 20 seeds: compile seconds (trace, lower and XLA compile
   of the one batched program), run seconds and seed-steps per second (seeds x trials x steps over
-  the run seconds), exactly as ``vgbp run`` measures them (``experiment.run``). The persistent
-  compilation cache and the store of compiled programs are on, as for ``vgbp run`` (``--no-cache``
-  turns them off); the ``cached`` column says whether a compile was a hit of either, so a warm
-  compile time is never mistaken for a cold one.
+  the run seconds), exactly as ``vgbp run`` measures them (``experiment.run``). The store of
+  compiled programs is on, as for ``vgbp run`` (``--no-cache`` turns it off; JAX's own
+  persistent cache stays off, see docs/caches.md); the ``cached`` column says whether a compile
+  was a hit of the store, so a warm compile time is never mistaken for a cold one.
 * **The NumPy reference** (``vgbp_jax.reference``, one seed of VGBP-LSTD, one Python step at a
   time): what a straightforward single-seed implementation achieves. It runs in a subprocess with
   one BLAS thread (``OPENBLAS_NUM_THREADS=1`` and friends, read when NumPy loads): with default BLAS
@@ -287,8 +287,7 @@ def _check_configs(names: list[str], plan: Plan) -> None:
 
 @contextlib.contextmanager
 def _cache_hits() -> Iterator[list[int]]:
-    """Count persistent-cache hits: JAX's ``cache_hits`` monitoring event, and the loads from the
-    store of compiled programs (``executables``)."""
+    """Count the loads from the store of compiled programs (``executables``)."""
     import jax
 
     from vgbp_jax import executables
@@ -296,7 +295,7 @@ def _cache_hits() -> Iterator[list[int]]:
     hits = [0]
 
     def listener(event: str, **kwargs: Any) -> None:
-        if event in ("/jax/compilation_cache/cache_hits", executables.HIT_EVENT):
+        if event == executables.HIT_EVENT:
             hits[0] += 1
 
     jax.monitoring.register_event_listener(listener)
