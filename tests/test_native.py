@@ -181,10 +181,19 @@ def test_without_the_kernel_the_selection_is_top_k(monkeypatch, rng):
     np.testing.assert_array_equal(native.smallest_k(x, 5), top_k_indices(x, 5))
 
 
+WRITES_ITS_OUTPUT = 'while [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n'
+
+
+def fake_compiler(folder, script: str):
+    """A shell script standing in for the C++ compiler."""
+    fake = folder / "cxx"
+    fake.write_text("#!/bin/sh\n" + script)
+    fake.chmod(0o755)
+    return fake
+
+
 def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
-    broken = tmp_path / "cxx"
-    broken.write_text("#!/bin/sh\necho 'no compiler here' >&2\nexit 1\n")
-    broken.chmod(0o755)
+    broken = fake_compiler(tmp_path, "echo 'no compiler here' >&2\nexit 1\n")
     target = tmp_path / "lib" / "libx.so"
     with pytest.raises(native.subprocess.CalledProcessError):
         native._compile([str(broken)], target)
@@ -197,9 +206,7 @@ def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
 
 
 def test_a_new_build_removes_month_old_libraries_of_other_versions(tmp_path):
-    fake = tmp_path / "cxx"  # a "compiler" that writes its -o file
-    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n')
-    fake.chmod(0o755)
+    fake = fake_compiler(tmp_path, WRITES_ITS_OUTPUT)
     folder = tmp_path / "native"
     folder.mkdir()
     old, recent = (folder / f"libvgbp_smallest_k-{n}.so" for n in ("old", "new"))
@@ -302,9 +309,7 @@ def test_a_library_never_built_is_built_without_a_warning(tmp_path, capsys):
 def test_a_library_that_fails_its_self_test_is_not_installed(tmp_path):
     """A "compiler" whose output is no working kernel: the self-test (in a process of its own)
     fails, and neither the library nor a checksum is left."""
-    fake = tmp_path / "cxx"
-    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n')
-    fake.chmod(0o755)
+    fake = fake_compiler(tmp_path, WRITES_ITS_OUTPUT)
     target = tmp_path / "lib" / "libvgbp_smallest_k-x.so"
     with pytest.raises(native.subprocess.CalledProcessError):
         native._build([str(fake)], target)

@@ -223,7 +223,8 @@ def _load(path: Path, device) -> jax.stages.Compiled | None:
             blob, in_tree, out_tree, backend=device.client, execution_devices=[device]
         )
     except Exception as exc:  # damaged, or written by an incompatible build: compile again
-        warn(f"compiled-program store entry unusable, compiling it again ({exc})")
+        reason = " ".join(str(exc).split())[:200]  # one line, whatever XLA said
+        warn(f"compiled-program store entry unusable, compiling it again ({reason})")
         return None
 
 
