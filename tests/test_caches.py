@@ -100,9 +100,12 @@ def test_damage_to_any_cache_file_never_changes_the_numbers(warm, tmp_path, whic
     run_damaged(warm, tmp_path, which, how)
 
 
-def test_jax_s_own_cache_is_not_used(warm):
-    """Even with ``JAX_COMPILATION_CACHE_DIR`` set (as ``vgbp`` was run here), nothing is kept
-    there: an unchecked copy of the programs could be loaded damaged."""
+def test_jax_s_own_cache_is_not_used(warm, tmp_path):
+    """Even with ``JAX_COMPILATION_CACHE_DIR`` set (as ``vgbp`` was run here), with the store or
+    without it (``--no-cache``), nothing is kept there: an unchecked copy of the programs could
+    be loaded damaged."""
     caches, _ = warm
-    jax_cache = caches / "jax"
-    assert not jax_cache.exists() or not any(jax_cache.iterdir())
+    proc = vgbp(tmp_path / "out", tmp_path, "--no-cache")
+    assert proc.returncode == 0, proc.stderr
+    for jax_cache in (caches / "jax", tmp_path / "jax"):
+        assert not jax_cache.exists() or not any(jax_cache.iterdir())

@@ -268,6 +268,9 @@ def _setup_jax(args) -> None:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    # Never JAX's own persistent cache, even where JAX_COMPILATION_CACHE_DIR names one: its
+    # entries are not checked before XLA loads them (docs/caches.md).
+    jax.config.update("jax_enable_compilation_cache", False)
     if not (args.no_cache or os.environ.get("VGBP_NO_CACHE")):
         enable_compilation_cache()
 
