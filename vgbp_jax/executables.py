@@ -267,11 +267,19 @@ def device_of(part: Any):
 
 
 def _concurrently(function: Callable, items: Sequence) -> list:
-    """``function`` of each item, in threads: XLA compiles and deserialises outside the GIL."""
+    """``function`` of each item, in threads: XLA compiles and deserialises outside the GIL. The
+    main thread polls, so that Ctrl-C or SIGTERM is heard at once, and leaves without waiting
+    for a compilation still running (the command line then exits at once)."""
     if len(items) == 1:
         return [function(items[0])]
-    with concurrent.futures.ThreadPoolExecutor(len(items)) as pool:
-        return list(pool.map(function, items))
+    pool = concurrent.futures.ThreadPoolExecutor(len(items))
+    try:
+        futures = [pool.submit(function, item) for item in items]
+        while not all(f.done() for f in futures):
+            time.sleep(0.01)
+        return [f.result() for f in futures]
+    finally:
+        pool.shutdown(wait=False)
 
 
 def compile_fresh(fn: Callable, parts: Sequence[Any]) -> list[jax.stages.Compiled]:
