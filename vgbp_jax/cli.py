@@ -361,10 +361,6 @@ def cmd_run(args) -> int:
         on_trial=None if args.no_progress else on_trial,
         memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
     )
-    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
-    # the main thread loads or compiles the run's programs (after the plan has checked the
-    # settings: the thread must not be the first to meet a value float32 cannot hold).
-    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     parts, evaluations = [], []
     try:
         for res in runs.results(on_compiled=compiled):
@@ -400,7 +396,7 @@ def cmd_run(args) -> int:
         compile_seconds=res.compile_seconds,
         run_seconds=res.run_seconds,
         steps=steps,
-        passive_return=passive.result()[0],
+        passive_return=experiment.passive_returns([cfg])[0],
         terminated=res.terminated,
         greedy_returns=res.greedy_returns,
     )

@@ -833,17 +833,17 @@ def passive_returns(cfgs: list[dict[str, Any]]) -> list[float]:
     (``results.convergence_trial``): -4934.8 on the pendulum (hanging still, 100 · 5π²), -50000 on
     the manipulator. Configurations of one environment and trial length share one program, their
     environment parameters (traced settings: a sweep may vary the reward) stacked along a vmapped
-    axis."""
+    axis, and kept in the store of compiled programs like the run's own."""
     groups: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(cfgs):
         groups.setdefault((cfg["env.name"], cfg["env.steps"]), []).append(i)
     out = [0.0] * len(cfgs)
     for (name, steps), members in groups.items():
         params = [config.env_params(cfgs[i]) for i in members]
-        stacked = jax.tree.map(lambda *xs: np.stack(xs), *params)
-        for i, value in zip(
-            members, np.asarray(_passive_program(name, steps)(stacked)), strict=True
-        ):
+        stacked = jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *params))
+        recipe = program_recipe("passive", {"env.name": name, "env.steps": steps})
+        (passive,) = _compile_each(_passive_program(name, steps), [(stacked,)], recipe)
+        for i, value in zip(members, np.asarray(passive(stacked)), strict=True):
             out[i] = float(value)
     return out
 
