@@ -181,10 +181,19 @@ def test_without_the_kernel_the_selection_is_top_k(monkeypatch, rng):
     np.testing.assert_array_equal(native.smallest_k(x, 5), top_k_indices(x, 5))
 
 
+WRITES_ITS_OUTPUT = 'while [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n'
+
+
+def fake_compiler(folder, script: str):
+    """A shell script standing in for the C++ compiler."""
+    fake = folder / "cxx"
+    fake.write_text("#!/bin/sh\n" + script)
+    fake.chmod(0o755)
+    return fake
+
+
 def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
-    broken = tmp_path / "cxx"
-    broken.write_text("#!/bin/sh\necho 'no compiler here' >&2\nexit 1\n")
-    broken.chmod(0o755)
+    broken = fake_compiler(tmp_path, "echo 'no compiler here' >&2\nexit 1\n")
     target = tmp_path / "lib" / "libx.so"
     with pytest.raises(native.subprocess.CalledProcessError):
         native._compile([str(broken)], target)
@@ -193,13 +202,11 @@ def test_a_failed_build_leaves_no_file_and_falls_back(tmp_path, monkeypatch):
     monkeypatch.setenv("VGBP_NATIVE_DIR", str(tmp_path))
     monkeypatch.delenv("VGBP_NATIVE", raising=False)  # so that it tries to build
     assert native.library.__wrapped__() is None  # uncached: the process's own kernel stays
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cxx", "lib"]  # tried, left nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "cxx", "lib"]  # tried, no .so
 
 
 def test_a_new_build_removes_month_old_libraries_of_other_versions(tmp_path):
-    fake = tmp_path / "cxx"  # a "compiler" that writes its -o file
-    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\necho built > "$2"\n')
-    fake.chmod(0o755)
+    fake = fake_compiler(tmp_path, WRITES_ITS_OUTPUT)
     folder = tmp_path / "native"
     folder.mkdir()
     old, recent = (folder / f"libvgbp_smallest_k-{n}.so" for n in ("old", "new"))
@@ -236,7 +243,79 @@ def test_disabled_by_the_environment(monkeypatch):
 
 def test_the_store_keys_programs_by_the_selection(monkeypatch):
     """A stored executable that calls the kernel must not be loaded where top_k is traced."""
-    with_kernel = executables._key("recipe", [np.zeros(3, np.float32)])
+    device = jax.devices()[0]
+    with_kernel = executables._key("recipe", (np.zeros(3, np.float32),), device)
     other = not native.available()
     monkeypatch.setattr(native, "available", lambda: other)
-    assert executables._key("recipe", [np.zeros(3, np.float32)]) != with_kernel
+    assert executables._key("recipe", (np.zeros(3, np.float32),), device) != with_kernel
+
+
+@pytest.fixture
+def built(tmp_path):
+    """A copy of this installation's library and its checksum in a folder of its own."""
+    if not native.available():
+        pytest.skip("the kernel could not be compiled")
+    lib = native.library()
+    copy = tmp_path / lib.name
+    shutil.copy(lib, copy)
+    shutil.copy(native._checksum_file(lib), native._checksum_file(copy))
+    return copy
+
+
+def test_a_built_library_is_recorded_with_its_checksum(built):
+    assert native._checksum_file(built).read_text().strip() == native._sha256(built)
+    assert native._verified(built)
+
+
+def _flip(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 1
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "damage",
+    {
+        "flipped bit": _flip,
+        "truncated": lambda p: p.write_bytes(p.read_bytes()[:4096]),
+        "another library": lambda p: p.write_bytes(b"\x7fELF" + bytes(1000)),
+        "checksum changed": lambda p: _flip(native._checksum_file(p)),
+        "checksum lost": lambda p: native._checksum_file(p).unlink(),
+        "library lost": lambda p: p.unlink(),
+    }.values(),
+    ids=[
+        "flipped bit",
+        "truncated",
+        "another library",
+        "checksum changed",
+        "checksum lost",
+        "library lost",
+    ],
+)
+def test_a_damaged_library_is_refused_before_it_is_loaded(built, capsys, damage):
+    """Checked before loading: loading a damaged library can kill the process by a signal."""
+    damage(built)
+    assert not native._verified(built)
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("vgbp: warning: the k-NN kernel") and "building it again" in line
+
+
+def test_a_library_never_built_is_built_without_a_warning(tmp_path, capsys):
+    assert not native._verified(tmp_path / "libvgbp_smallest_k-x.so")
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.skipif(not has_compiler, reason="no C++ compiler")
+def test_a_library_that_fails_its_self_test_is_not_installed(tmp_path):
+    """A "compiler" whose output is no working kernel: the self-test (in a process of its own)
+    fails, and neither the library nor a checksum is left."""
+    fake = fake_compiler(tmp_path, WRITES_ITS_OUTPUT)
+    target = tmp_path / "lib" / "libvgbp_smallest_k-x.so"
+    with pytest.raises(native.subprocess.CalledProcessError):
+        native._build([str(fake)], target)
+    assert sorted(p.name for p in target.parent.iterdir()) == [".lock"]
+
+
+@compiled
+def test_the_self_test_passes_for_the_built_library(built):
+    native._self_test(built)  # raises on a difference from lax.top_k or a crash

@@ -331,6 +331,9 @@ def _setup_jax(args) -> None:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    # Never JAX's own persistent cache, even where JAX_COMPILATION_CACHE_DIR names one: its
+    # entries are not checked before XLA loads them (docs/caches.md).
+    jax.config.update("jax_enable_compilation_cache", False)
     if not (args.no_cache or os.environ.get("VGBP_NO_CACHE")):
         enable_compilation_cache()
 
@@ -410,10 +413,6 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         on_trial=None if args.no_progress else on_trial,
         memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
     )
-    # R₀ for the convergence criterion: a small program of its own, compiled in a thread while
-    # the main thread loads or compiles the run's programs (after the plan has checked the
-    # settings: the thread must not be the first to meet a value float32 cannot hold).
-    passive = concurrent.futures.ThreadPoolExecutor(1).submit(experiment.passive_returns, [cfg])
     parts, evaluations = [], []
     try:
         for res in runs.results(on_compiled=compiled):
@@ -449,7 +448,7 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         compile_seconds=res.compile_seconds,
         run_seconds=res.run_seconds,
         steps=steps,
-        passive_return=passive.result()[0],
+        passive_return=experiment.passive_returns([cfg])[0],
         terminated=res.terminated,
         greedy_returns=res.greedy_returns,
     )
@@ -545,14 +544,15 @@ def cache_dir() -> Path:
 
 
 def enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, so a second run of the same program skips compiling,
-    and the store of whole compiled programs (``executables``), so that it skips tracing too."""
+    """The store of compiled programs (``executables``), so that a second run of the same program
+    skips tracing, lowering and compiling. JAX's own persistent cache stays off: the store holds
+    every program worth keeping, and an executable that XLA:CPU loaded from JAX's cache cannot
+    be serialised into the store (its kernels are missing when the copy runs)."""
     import jax
 
     from vgbp_jax import executables
 
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_enable_compilation_cache", False)
     executables.enable(cache_dir() / "executables")
 
 
