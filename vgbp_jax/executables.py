@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import serialize_executable
 
-from vgbp_jax import files, native
+from vgbp_jax import files, native, provenance
 
 HIT_EVENT = "/vgbp/executable_store/hits"  # a jax.monitoring event per executable loaded
 
@@ -77,16 +77,10 @@ def enabled() -> Path | None:
     return _root
 
 
-@functools.cache
 def source_hash() -> str:
-    """A hash of every Python and C++ file of the package: any change of the code makes a new
-    store."""
-    h = hashlib.sha256()
-    package = Path(__file__).parent
-    for path in sorted([*package.rglob("*.py"), *package.rglob("*.cc")]):
-        h.update(str(path.relative_to(package)).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()[:16]
+    """The package source's hash (``provenance.source_hash``, read once per process), shortened
+    to name the store's folder of this version: any change of the code makes a new store."""
+    return provenance.source_hash()[:16]
 
 
 # The distributions whose code runs while a program is traced and lowered.
