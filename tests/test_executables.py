@@ -288,7 +288,8 @@ def test_a_new_process_loads_the_stored_program(tmp_path):
         with xr.open_dataset(out / "results.nc") as ds:
             outs.append(ds.load())
         stamps.append({p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.xla")})
-    assert len(stamps[0]) == 4  # the run and the evaluation program, for each of both devices
+    # the run and the evaluation program for each of both devices, and the passive return's
+    assert len(stamps[0]) == 5
     assert stamps[1] == stamps[0]
     xr.testing.assert_identical(outs[1], outs[0])  # returns, policy maps, greedy trials
 

@@ -650,6 +650,8 @@ def test_zero_exploration_never_moves_the_pendulum():
 
 
 def floats_in(lo=None, hi=None, *, lo_open=False, hi_open=False):
+    """Floats in the range that float32 can hold too: a smaller magnitude than its smallest normal
+    number would become 0 or lose its digits, which the command line refuses without --x64."""
     return st.floats(
         min_value=lo,
         max_value=hi,
@@ -657,7 +659,7 @@ def floats_in(lo=None, hi=None, *, lo_open=False, hi_open=False):
         exclude_max=hi_open,
         allow_nan=False,
         allow_infinity=False,
-    )
+    ).filter(lambda v: v == 0 or abs(v) >= np.finfo(np.float32).tiny)
 
 
 def log_uniform(lo: float, hi: float):
