@@ -1,4 +1,4 @@
-"""Reliability (issue "Reliability").
+"""Reliability: bad input, damaged files, interruptions and numerical edge cases.
 
 1. Reproducibility: the same command gives the same numbers, and a seed gives bitwise the same
    numbers alone (``--seeds 1 --seed s``) as inside a batch (``--seeds 4``), for every algorithm
