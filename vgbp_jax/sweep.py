@@ -76,9 +76,7 @@ class Sweep:
 
     def digest(self) -> str:
         """Identifies the sweep's computations: a rerun may reuse chunks only if it matches."""
-        # devices excluded: a run's numbers do not depend on them (experiment.build)
-        cfgs = [{k: v for k, v in p.cfg.items() if k != "devices"} for p in self.points]
-        text = json.dumps(cfgs, sort_keys=True, default=str)
+        text = _canonical([_numbers_config(p.cfg) for p in self.points])
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
