@@ -23,3 +23,14 @@ def run_main(argv: list[str]) -> tuple[int, str, str]:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = cli.main(argv)
     return rc, out.getvalue(), err.getvalue()
+
+
+# a Python program's preamble that makes gymnax, flax and rejax unimportable
+WITHOUT_EXTRA = """
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("gymnax", "flax", "rejax"):
+            raise ImportError(f"No module named {name!r}")
+sys.meta_path.insert(0, Block())
+"""

@@ -1,6 +1,7 @@
 """The gymnax interface against the engine's own step (bit for bit), its observation and action
-scaling, automatic reset and episode length; the core package without the extra; rejax's SAC,
-TD3 and PPO training on both systems with a tiny budget."""
+scaling, automatic reset and episode length; the core package without the extra; rejax's own SAC,
+TD3 and PPO (the library's ``create`` and ``train``, nothing of ours) training on both systems
+with a tiny budget."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from clihelp import WITHOUT_EXTRA
 
 from vgbp_jax import envs
 
@@ -144,17 +146,6 @@ def test_make_keeps_the_episode_length_and_the_trial_length_together():
     assert jax.jit(lambda q: q)(p).max_steps_in_episode == 50  # static: survives tracing
 
 
-# a Python program's preamble that makes gymnax, flax and rejax unimportable
-WITHOUT_EXTRA = """
-import sys
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("gymnax", "flax", "rejax"):
-            raise ImportError(f"No module named {name!r}")
-sys.meta_path.insert(0, Block())
-"""
-
-
 def test_core_imports_without_the_extra():
     """With gymnax, flax and rejax unimportable the core package and its command line import, and
     the interface says in one line what to install."""
@@ -223,51 +214,3 @@ def test_rejax_sac_trains_on_the_pendulum():
 def test_rejax_trains_on_both_systems(algo, name):
     _, p, lengths, returns = train(algo, name, **SETTINGS[algo])
     check_returns(p, lengths, returns)
-
-
-def test_return_recorder_keeps_the_last_trials_return():
-    from vgbp_jax import baselines
-
-    env, p = gymnax.make("pendulum")
-    rec = baselines.ReturnRecorder(env)
-    _, state = rec.reset(jax.random.key(0), p)
-    assert np.isnan(float(state.last))
-    step, total = jax.jit(rec.step), 0.0
-    for i in range(p.max_steps_in_episode + 1):
-        _, state, r, done, _ = step(jax.random.key(i), state, jnp.full((1,), 0.3), p)
-        total += float(r) if i < p.max_steps_in_episode else 0.0
-        assert bool(done) == (i == p.max_steps_in_episode - 1)
-    np.testing.assert_allclose(float(state.last), total, rtol=1e-5)
-    assert float(state.running) == float(r)  # the next trial's first reward
-    zero = baselines.mean_return(env, p, lambda o: jnp.zeros(1))
-    np.testing.assert_allclose(float(zero), -100 * 5 * np.pi**2, rtol=1e-5)  # hanging still
-
-
-def test_baselines_command_without_the_extra_says_what_to_install():
-    script = (
-        WITHOUT_EXTRA
-        + """
-import runpy
-sys.argv = ["x", "pendulum-sac"]
-runpy.run_module("vgbp_jax.baselines", run_name="__main__")
-"""
-    )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
-    assert proc.returncode == 2
-    assert proc.stderr.count("\n") == 1 and "pip install 'vgbp-jax[baselines]'" in proc.stderr
-
-
-@pytest.mark.slow
-def test_baseline_experiment_writes_a_run_that_vgbp_plot_draws(tmp_path):
-    from vgbp_jax import baselines, cli, results
-
-    out = tmp_path / "sac"
-    assert baselines.main(["pendulum-sac", "--seeds", "2", "--trials", "3", "--out", str(out)]) == 0
-    summary = results.load_summary(out)
-    assert summary["algorithm"] == "rejax-sac" and summary["trials"] == 3
-    assert len(summary["greedy_test_mean"]) == 3
-    ds = results.open_results(out)
-    assert ds.returns.shape == ds.greedy_test_returns.shape == (2, 3)
-    assert np.all(np.isfinite(ds.returns.values))
-    assert baselines.main(["pendulum-sac", "--out", str(out)]) == 2  # no overwrite without --force
-    assert cli.main(["plot", str(out), "--out", str(tmp_path / "cmp.png")]) == 0

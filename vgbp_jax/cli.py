@@ -364,16 +364,86 @@ def _check_out(out: Path, force: bool) -> None:
 
 
 def cmd_run(args) -> int:
+    from vgbp_jax import config
+
     cfg = _run_config(args)
     out = args.out or Path("runs") / cfg["experiment"]
     _check_out(out, args.force)
+    baseline = cfg["algorithm"] in config.BASELINES
+    if baseline and args.x64:
+        raise UsageError(f"{cfg['algorithm']}: rejax's networks compute in float32; no --x64")
 
     _setup_jax(args)
     from vgbp_jax import files
 
     with files.locked(out):
         _check_out(out, args.force)  # again, now that no other command writes there
-        return _run_into(args, cfg, out)
+        return (_run_baseline if baseline else _run_into)(args, cfg, out)
+
+
+def _run_baseline(args, cfg: dict, out: Path) -> int:
+    """``vgbp run`` of one of rejax's methods (vgbp_jax.deeprl): every seed in one program, the
+    same files as the engine's runs."""
+    import numpy as np
+
+    from vgbp_jax import deeprl
+
+    bar = None
+
+    def on_trial(done: int) -> None:  # from the program, as its runs progress
+        nonlocal bar
+        if bar is None:  # created at the first trial, so that its rate leaves compilation out
+            bar = _progress_bar(cfg["trials"], cfg["experiment"], delay=0.5)
+        bar.update(done - bar.n)
+
+    try:
+        res = deeprl.train([cfg], None if args.no_progress else on_trial)
+    finally:
+        if bar is not None:
+            bar.close()
+    returns, greedy, final = res["returns"][0], res["greedy"][0], res["final_greedy"][0]
+    either = returns + greedy + final[:, None]  # NaN or inf where any of them is
+    bad = _nonfinite(either, np.full(returns.shape, -1))
+    if bad is not None:
+        print(
+            f"{PROG}: error: {cfg['experiment']}: non-finite return at seed "
+            f"{cfg['seed'] + bad[0]}, trial {bad[1] + 1}; no results written",
+            file=sys.stderr,
+        )
+        return 1
+    from vgbp_jax import files, plots, results
+
+    summary = results.summarize(
+        returns,
+        cfg,
+        trial_seconds=res["trial_seconds"],
+        compile_seconds=res["compile_seconds"],
+        run_seconds=res["run_seconds"],
+        steps=res["steps"],
+        passive_return=res["passive"],
+        greedy_returns=greedy,
+    )
+    summary["final_greedy_return_mean"] = float(final.mean())
+    summary["versions"] = {**summary["versions"], **deeprl.versions()}
+    seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
+    ds = results.dataset(
+        returns, seeds, {"experiment": cfg["experiment"], "config": cfg}, greedy_returns=greedy
+    )
+    ds["greedy_return"] = ("seed", final)
+    ds["greedy_return"].attrs.update(long_name="return of the final greedy policy")
+    out.mkdir(parents=True, exist_ok=True)
+    files.remove_outputs(out, files.RUN_OUTPUTS)
+    results.write_dataset(out / "results.nc", ds)
+    files.atomic_write(out / "learning_curve.png", lambda p: plots.learning_curve(summary, p))
+    results.write_summary(out / "summary.json", summary)  # last: its presence marks a whole run
+    conv = summary["convergence_trial"]
+    print(
+        f"{cfg['experiment']}: {summary['seeds']} seeds x {cfg['trials']} trials; "
+        f"final return {summary['final_return_mean']:.1f}, final greedy policy "
+        f"{summary['final_greedy_return_mean']:.1f}; convergence trial {conv}; "
+        f"compile {res['compile_seconds']:.1f} s, run {res['run_seconds']:.1f} s; wrote {out}"
+    )
+    return 0
 
 
 def _run_into(args, cfg: dict, out: Path) -> int:

@@ -24,6 +24,7 @@ from vgbp_jax.approx.lstd import SOLVERS, WOODBURY_CHUNK
 from vgbp_jax.envs import REGISTRY as ENVS
 
 ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
+BASELINES = ("rejax-sac", "rejax-td3", "rejax-ppo")  # rejax's deep-RL methods: vgbp_jax.deeprl
 RATE_SCHEDULES = ("constant", "polynomial")
 
 
@@ -395,12 +396,15 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 def validate(flat: dict[str, Any]) -> dict[str, Any]:
     """Check keys, types and ranges and fill defaults; returns the complete configuration."""
+    if flat.get("algorithm") in BASELINES:
+        return _validate_baseline(flat)
     env_name = flat.get("env.name", "pendulum")
     if env_name not in ENVS:
         raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
     algorithm = flat.get("algorithm", "vgbp-lstd")
     if algorithm not in ALGORITHMS:
-        raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+        known = ", ".join(ALGORITHMS + BASELINES)
+        raise ConfigError(f"algorithm: {algorithm!r} is not one of {known}")
     sch = schema(env_name, algorithm)
     for key in flat:
         if key not in sch:
@@ -412,6 +416,28 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
             )
     cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
     _check_consistency(cfg)
+    return cfg
+
+
+def _validate_baseline(flat: dict[str, Any]) -> dict[str, Any]:
+    """``validate`` for rejax's methods (vgbp_jax.deeprl), whose settings are rejax's fields."""
+    try:
+        from vgbp_jax import deeprl
+    except ImportError as err:  # the extra is missing: say what to install
+        raise ConfigError(f"{flat['algorithm']}: {err}") from None
+    env_name = flat.get("env.name", "pendulum")
+    if env_name not in deeprl.ENV_NAMES:
+        raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(deeprl.ENV_NAMES)}")
+    sch = deeprl.schema(flat["algorithm"], env_name)
+    for key in flat:
+        if key not in sch:
+            hint = difflib.get_close_matches(key, list(sch), n=1)
+            raise ConfigError(
+                f"unknown key {key!r} for {flat['algorithm']}"
+                + (f"; did you mean {hint[0]!r}?" if hint else "")
+            )
+    cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
+    deeprl.check(cfg)
     return cfg
 
 

@@ -133,6 +133,11 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
             if not isinstance(base, str):
                 raise ConfigError(f"experiment: expected a name, got {base!r}")
             cfg = config.load(base, {**fixed, **settings})
+            if cfg["algorithm"] in config.BASELINES:  # rejax's program: not the engine's chunks
+                raise ConfigError(
+                    f"{cfg['algorithm']} runs with vgbp run, a sweep of it with "
+                    "benchmarks/deeprl_sweep.py"
+                )
         except ConfigError as exc:
             raise ConfigError(f"sweep point {i} ({where}): {exc}") from None
         points.append(Point(i, overrides, {**cfg, "experiment": f"{path.stem}/{i:04d}"}))
