@@ -163,8 +163,10 @@ def test_vgbp_run_writes_the_files_of_every_run_and_vgbp_plot_draws_them(tmp_pat
     np.testing.assert_allclose(summary["passive_return"], -4934.8, atol=0.1)
     ds = results.open_results(out)
     assert ds.returns.shape == ds.greedy_test_returns.shape == (2, 3)
-    assert ds.greedy_return.shape == (2,)
-    np.testing.assert_allclose(ds.greedy_return, ds.greedy_test_returns[:, -1], rtol=1e-6)
+    assert ds.greedy_return.dims == ("seed", "start") and ds.greedy_return.shape == (2, 1)
+    final = ds.greedy_return.mean("start")
+    np.testing.assert_allclose(final, ds.greedy_test_returns[:, -1], rtol=1e-6)
+    np.testing.assert_allclose(summary["final_greedy_return_mean"], final.mean(), rtol=1e-6)
     assert json.loads(ds.attrs["config"])["rejax.batch_size"] == 16
     assert (out / "learning_curve.png").stat().st_size > 0
     rc, _, err = run_main(argv)  # no overwrite without --force

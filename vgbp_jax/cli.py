@@ -402,7 +402,7 @@ def _run_baseline(args, cfg: dict, out: Path) -> int:
         if bar is not None:
             bar.close()
     returns, greedy, final = res["returns"][0], res["greedy"][0], res["final_greedy"][0]
-    either = returns + greedy + final[:, None]  # NaN or inf where any of them is
+    either = returns + greedy + final.sum(axis=1, keepdims=True)  # NaN or inf where any is
     bad = _nonfinite(either, np.full(returns.shape, -1))
     if bad is not None:
         print(
@@ -429,7 +429,8 @@ def _run_baseline(args, cfg: dict, out: Path) -> int:
     ds = results.dataset(
         returns, seeds, {"experiment": cfg["experiment"], "config": cfg}, greedy_returns=greedy
     )
-    ds["greedy_return"] = ("seed", final)
+    ds.coords["start"] = np.arange(final.shape[1], dtype=np.int32)
+    ds["greedy_return"] = (("seed", "start"), final)
     ds["greedy_return"].attrs.update(long_name="return of the final greedy policy")
     out.mkdir(parents=True, exist_ok=True)
     files.remove_outputs(out, files.RUN_OUTPUTS)

@@ -176,10 +176,15 @@ def episode_return(env, params, act: Callable, obs, state) -> jax.Array:
     return total
 
 
-def mean_return(env, params, act: Callable, n: int = EVAL_STARTS) -> jax.Array:
-    """``episode_return`` averaged over the starts of a greedy test (``start_states``)."""
+def start_returns(env, params, act: Callable, n: int = EVAL_STARTS) -> jax.Array:
+    """``episode_return`` from each start of a greedy test (``start_states``)."""
     obs, states = start_states(env, params, n)
-    return jnp.mean(jax.vmap(lambda o, s: episode_return(env, params, act, o, s))(obs, states))
+    return jax.vmap(lambda o, s: episode_return(env, params, act, o, s))(obs, states)
+
+
+def mean_return(env, params, act: Callable, n: int = EVAL_STARTS) -> jax.Array:
+    """``episode_return`` averaged over the starts of a greedy test."""
+    return jnp.mean(start_returns(env, params, act, n))
 
 
 def zero_action(env, params) -> Callable:
@@ -325,9 +330,9 @@ def _with_network(algo, hidden: tuple[int, ...]):
 
 
 def final_greedy(env, params, algo, ts) -> jax.Array:
-    """The final policy's greedy return, over FINAL_EVAL_STARTS random starts of a gymnax
-    system, or the engine's start states."""
-    return mean_return(env, params, lambda o: greedy_action(algo, ts, o), FINAL_EVAL_STARTS)
+    """The final policy's greedy return from each of FINAL_EVAL_STARTS random starts of a
+    gymnax system, or from each of the engine's start states."""
+    return start_returns(env, params, lambda o: greedy_action(algo, ts, o), FINAL_EVAL_STARTS)
 
 
 def _trials_done(on_trial: Callable, runs: int) -> Callable:
@@ -339,8 +344,8 @@ def _trials_done(on_trial: Callable, runs: int) -> Callable:
 def train(cfgs: list[dict[str, Any]], on_trial: Callable | None = None) -> dict[str, Any]:
     """Every seed of every configuration in ``cfgs`` (the same static settings; traced ones may
     differ) as one program, ``on_trial(trials done)`` called as the runs progress. Returns arrays
-    (point, seed, trial) of the learning and greedy returns, (point, seed) of the final policy's
-    greedy return, the passive return, timings."""
+    (point, seed, trial) of the learning and greedy returns, (point, seed, start) of the final
+    policy's greedy returns, the passive return, timings."""
     first = cfgs[0]
     env, params = make_env(first["env.name"])
     keys = traced_keys(first)
@@ -377,7 +382,7 @@ def train(cfgs: list[dict[str, Any]], on_trial: Callable | None = None) -> dict[
     return {
         "returns": np.asarray(learning, np.float64).reshape(*shape, -1),
         "greedy": np.asarray(greedy, np.float64).reshape(*shape, -1),
-        "final_greedy": np.asarray(final, np.float64).reshape(shape),
+        "final_greedy": np.asarray(final, np.float64).reshape(*shape, -1),
         "passive": float(passive),
         "trial_seconds": trial_seconds(first["env.name"], params) * first["rejax.num_envs"],
         "steps": params.max_steps_in_episode * first["rejax.num_envs"],
