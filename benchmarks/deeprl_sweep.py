@@ -33,6 +33,7 @@ def score(greedy: np.ndarray) -> float:
 def evaluate(cfgs: list[dict]) -> list[dict]:
     res = deeprl.train(cfgs)
     rows = []
+    print(f"{len(cfgs)} points, {res['run_seconds']:.0f} s", file=sys.stderr, flush=True)
     for i, cfg in enumerate(cfgs):
         mean = res["returns"][i].mean(axis=0)
         final = float(mean[-results.final_window(len(mean)) :].mean())
@@ -58,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=150)
     parser.add_argument("--json", help="write the rows to this file")
     args = parser.parse_args(argv)
-    base = config.load(args.experiment, {"seeds": args.seeds, "trials": args.trials})
+    # micro-batches of one point's seeds: no padding, and a point's numbers its own
+    sizes = {"seeds": args.seeds, "trials": args.trials, "micro_batch": args.seeds}
+    base = config.load(args.experiment, sizes)
     grid = [
         {**base, "rejax.learning_rate": lr, "gamma": g}
         for lr, g in itertools.product(LEARNING_RATES, GAMMAS)
