@@ -22,6 +22,7 @@ import numpy as np
 from vgbp_jax.approx.llr import METRICS, REDUNDANCY_RULES, REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS, WOODBURY_CHUNK
 from vgbp_jax.envs import REGISTRY as ENVS
+from vgbp_jax.envs.from_gymnax import FromGymnax, missing_extra
 
 ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
 RATE_SCHEDULES = ("constant", "polynomial")
@@ -398,6 +399,7 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     env_name = flat.get("env.name", "pendulum")
     if env_name not in ENVS:
         raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
+    _check_extra(env_name)
     algorithm = flat.get("algorithm", "vgbp-lstd")
     if algorithm not in ALGORITHMS:
         raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
@@ -413,6 +415,14 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
     _check_consistency(cfg)
     return cfg
+
+
+def _check_extra(env_name: str) -> None:
+    """An environment of another library (envs/from_gymnax.py) needs its optional extra."""
+    if issubclass(ENVS[env_name], FromGymnax):
+        problem = missing_extra()
+        if problem:
+            raise ConfigError(f"env.name: {env_name} {problem}")
 
 
 SEED_LIMIT = 2**31  # every seed index must be below it
@@ -456,6 +466,11 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
                 raise ConfigError(f"actions[{i}]: {u} lies outside [-env.a_max, env.a_max]")
     if "critic.rbf.counts" in cfg:
         _check_rbf(cfg, env)
+    if cfg.get("model.kind") == "exact" and not getattr(env, "differentiable", True):
+        raise ConfigError(
+            f"model.kind: exact needs the derivatives of {env.name}'s step, which it has not; "
+            "use llr"
+        )
     if cfg.get("critic.terminal_init") and not hasattr(env, "terminal_projection"):
         raise ConfigError(f"critic.terminal_init: {env.name} has no terminal states")
     for prefix in ("critic", "actor"):
