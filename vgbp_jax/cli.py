@@ -462,6 +462,8 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         # evaluate the final policies and the main thread waits for them.
         curve = pool.submit(_png, functools.partial(plots.learning_curve, summary))
         evaluation = experiment.join_evaluations([*evaluations, runs.evaluate(last)])
+        # a new dict: the learning curve's thread may still read the summary
+        summary = {**summary, **results.final_greedy_summary(evaluation)}
         ds = results.dataset(
             res.returns,
             res.seeds,
@@ -484,9 +486,12 @@ def _run_into(args, cfg: dict, out: Path) -> int:
     terminal = (
         f"terminal fraction {summary['terminal_fraction']:.3f}; " if res.terminated.any() else ""
     )
+    starts = summary["final_greedy_starts"]
+    over = f" (mean over {starts} start states)" if starts > 1 else ""
     print(
         f"{cfg['experiment']}: {summary['seeds']} seeds x {trials} trials; "
         f"final return {summary['final_return_mean']:.1f}{ci}; {terminal}"
+        f"greedy return of the final policies {summary['final_greedy_return_mean']:.1f}{over}; "
         f"convergence trial {conv}{minutes}, strict {strict}; "
         f"compile {res.compile_seconds:.1f} s, run {res.run_seconds:.1f} s, "
         f"{summary['seed_steps_per_second']:,.0f} seed-steps/s; "

@@ -81,15 +81,26 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
     return trial
 
 
+# The root of the keys of the evaluations' start states; the runs' keys come from ROOT_SEED.
+START_SEED = 1
+
+
+def start_key(start) -> jax.Array:
+    """The reset key of start state number ``start`` of the greedy evaluations: the same for
+    every seed and run, so that an environment with random starts (envs/from_gymnax.py) has a
+    fixed set of evaluation starts. The paper's systems ignore it (their starts are fixed)."""
+    return jax.random.fold_in(jax.random.PRNGKey(START_SEED), jnp.asarray(start, jnp.uint32))
+
+
 def make_rollout(env, agent: Agent, steps: int) -> Callable:
     """A trial of ``agent``'s greedy policy (no exploration, no learning) from start state
-    ``start``: (states (steps + 1, d), actions (steps, n_a), rewards (steps,)); inert after a
-    terminal state (the state held, no reward)."""
-    key = jax.random.PRNGKey(0)  # the systems are deterministic
+    ``start``, reset with ``reset_key``: (states (steps + 1, d), actions (steps, n_a), rewards
+    (steps,)); inert after a terminal state (the state held, no reward)."""
+    key = jax.random.PRNGKey(0)  # the steps' keys: every system here steps deterministically
 
-    def rollout(agent_state, hp, start):
+    def rollout(agent_state, hp, start, reset_key):
         env_p = hp["env"]
-        obs, env_state = env.reset(key, env_p, start)
+        obs, env_state = env.reset(reset_key, env_p, start)
 
         def step(carry, _):
             obs, env_state, alive = carry
@@ -113,19 +124,29 @@ def make_rollout(env, agent: Agent, steps: int) -> Callable:
 
 def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
     """The trial of ``make_trial``; with ``static["greedy_test"]`` followed by a trial of the
-    greedy policy just learned, from the trial's start state, which changes nothing (its
-    return is the third output, else None): the learning curve of the policy itself, without
-    the exploration, as [6] and public MLAC code report it."""
+    greedy policy just learned, which changes nothing (its return is the third output, else
+    None): the learning curve of the policy itself, without the exploration, as [6] and public
+    MLAC code report it. It starts from the trial's start state (the paper's systems: the
+    manipulator's corner ``index % 4``); an environment with random starts (``test_starts``,
+    envs/from_gymnax.py) plays it from that many random starts instead, drawn from the trial's
+    key (the run's key stream), and returns their mean."""
     learn = make_trial(env, agent, static["env.steps"])
     test = static.get("greedy_test", False)
     rollout = make_rollout(env, agent, static["env.steps"]) if test else None
+    starts = getattr(env, "test_starts", 1)
+
+    def greedy_return(agent_state, key, index, hp):
+        if starts == 1:  # from the learning trial's start: its reset key (make_trial)
+            return jnp.sum(rollout(agent_state, hp, index, jax.random.split(key, 3)[0])[2])
+        keys = jax.random.split(jax.random.fold_in(key, 1), starts)  # apart from make_trial's
+        rewards = jax.vmap(rollout, in_axes=(None, None, None, 0))(agent_state, hp, index, keys)[2]
+        return jnp.mean(jnp.sum(rewards, axis=-1))
 
     def trial(agent_state, key, index, hp):
         agent_state, (ret, terminated) = learn(agent_state, key, index, hp)
         if not test:
             return agent_state, (ret, terminated, None)
-        _, _, rewards = rollout(agent_state, hp, index)
-        return agent_state, (ret, terminated, jnp.sum(rewards))
+        return agent_state, (ret, terminated, greedy_return(agent_state, key, index, hp))
 
     return trial
 
@@ -356,8 +377,10 @@ def evaluate(
 
     def evaluate_batch(state, hp, group):
         del group
-        each_start = jax.vmap(rollout, in_axes=(None, None, 0))
-        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None))(state, hp, jnp.arange(starts))
+        each_start = jax.vmap(rollout, in_axes=(None, None, 0, 0))
+        index = jnp.arange(starts)
+        keys = jax.vmap(start_key)(index)
+        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None, None))(state, hp, index, keys)
         pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
         return pol, s, a, r
 
@@ -855,7 +878,7 @@ def _passive_program(name: str, steps: int) -> Callable:
     starts = jnp.arange(getattr(env, "start_states", 1))
 
     def passive(env_p):
-        rewards = jax.vmap(lambda s: rollout(None, {"env": env_p}, s)[2])(starts)
+        rewards = jax.vmap(lambda s: rollout(None, {"env": env_p}, s, start_key(s))[2])(starts)
         return jnp.mean(jnp.sum(rewards, axis=-1))
 
     return jax.jit(jax.vmap(passive))

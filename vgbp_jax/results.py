@@ -126,8 +126,9 @@ def dataset(
 
     With an ``evaluation`` (experiment.Evaluation) of the final agents it also holds what the
     figures of ``vgbp plot`` need: ``greedy_states`` (seed, time, state), ``greedy_actions``
-    (seed, step, action), ``greedy_return`` (seed) and, for a two-dimensional state,
-    ``policy`` (seed, <state 0>, <state 1>, action): the greedy action over a grid.
+    (seed, step, action), ``greedy_return`` (seed, start), its mean over the start states
+    ``greedy_return_mean`` (seed) and, for a two-dimensional state, ``policy`` (seed,
+    <state 0>, <state 1>, action): the greedy action over a grid.
     """
     _n_seeds, n_trials = returns.shape
     ds = xr.Dataset(
@@ -148,6 +149,9 @@ def dataset(
     return ds
 
 
+START_LONG_NAME = "start state (trial number modulo the number of starts)"
+
+
 def _add_evaluation(ds: xr.Dataset, ev: Any, env: Any, dt: float) -> None:
     d, n_a = ev.states.shape[-1], ev.actions.shape[-1]
     names = getattr(env, "state_names", tuple(f"s{i}" for i in range(d)))
@@ -164,10 +168,14 @@ def _add_evaluation(ds: xr.Dataset, ev: Any, env: Any, dt: float) -> None:
     ds["greedy_states"] = ((*dims, "time", "state"), np.asarray(ev.states, np.float64))
     ds["greedy_actions"] = ((*dims, "step", "action"), np.asarray(ev.actions, np.float64))
     ds["greedy_return"] = (dims, np.asarray(ev.rewards, np.float64).sum(axis=-1))
+    ds["greedy_return_mean"] = ds["greedy_return"].mean("start")
     ds["greedy_states"].attrs.update(long_name="greedy trajectory", units=", ".join(units))
     ds["greedy_actions"].attrs.update(long_name="greedy actions", units=", ".join(a_units))
     ds["greedy_return"].attrs.update(long_name="return of the final greedy policy")
-    ds["start"].attrs.update(long_name="start state (trial number modulo the number of starts)")
+    ds["greedy_return_mean"].attrs.update(
+        long_name="return of the final greedy policy, mean over the start states"
+    )
+    ds["start"].attrs.update(long_name=getattr(env, "start_long_name", START_LONG_NAME))
     ds["time"].attrs.update(units="s")
     if ev.policy is not None:
         x0, x1 = (f"map_{n}" for n in names[:2])
@@ -273,6 +281,20 @@ def greedy_summary(greedy_returns: np.ndarray, env: str) -> dict[str, list]:
             np.where(np.isnan(g).any(axis=0), np.nan, failed)
         )
     return out
+
+
+def final_greedy_summary(evaluation: Any) -> dict[str, Any]:
+    """The summary's measure of the final policies (``evaluation``: experiment.Evaluation): each
+    seed's greedy return, averaged over the evaluation's start states (one for the pendulum, the
+    four corners of the manipulator, 100 random starts of gymnax-pendulum), then its mean over
+    the seeds with the 95% interval of that mean, and the number of start states."""
+    per_seed = np.asarray(evaluation.rewards, float).sum(axis=-1).mean(axis=1)
+    mean, lo, hi = mean_ci95(per_seed[:, None], axis=0)
+    return {
+        "final_greedy_return_mean": float(mean[0]),
+        "final_greedy_return_ci95": _none_if_nan(np.concatenate([lo, hi])),
+        "final_greedy_starts": int(evaluation.rewards.shape[1]),
+    }
 
 
 def terminal_fraction(terminated: np.ndarray | None) -> float:

@@ -72,6 +72,7 @@ class FromGymnax:
     action_dim: int
     start_states = 100  # random starts (fixed key) the final greedy policies are evaluated from
     test_starts = 5  # random starts (from the run's keys) of each trial's greedy test
+    start_long_name = "random start: gymnax's reset with the key experiment.start_key(start)"
     # gymnax's step stops gradients: an exact model (model.kind = "exact") would be all zeros
     differentiable = False
 
