@@ -150,17 +150,22 @@ def policy_map(ds, seed: int | None = None, path: Path | None = None) -> plt.Fig
     return _save(fig, path)
 
 
+TRAJECTORIES_DRAWN = 4  # the manipulator's four corners; of gymnax-pendulum's 100 starts the first
+
+
 def trajectory(ds, seed: int | None = None, path: Path | None = None) -> plt.Figure:
-    """Trials of one seed's final greedy policy, one line per start state: every state component
-    and action against time (Fig. 3 for the pendulum, Fig. 6 for the manipulator's corners)."""
+    """Trials of one seed's final greedy policy, one line per start state (at most
+    TRAJECTORIES_DRAWN; the title's return is the mean over all): every state component and
+    action against time (Fig. 3 for the pendulum, Fig. 6 for the manipulator's corners)."""
     seed = int(ds.seed[0]) if seed is None else seed
     states, actions = ds["greedy_states"].sel(seed=seed), ds["greedy_actions"].sel(seed=seed)
     n_s, n_a = states.sizes["state"], actions.sizes["action"]
     fig, axes = plt.subplots(n_s + n_a, 1, figsize=(6, 1.5 * (n_s + n_a) + 0.6), sharex=True)
     units = states.attrs.get("units", "").split(", ")
     a_units = actions.attrs.get("units", "").split(", ")
-    for start in ds["start"].values:
-        label = f"start {start}" if ds.sizes["start"] > 1 else None
+    drawn = ds["start"].values[:TRAJECTORIES_DRAWN]
+    for start in drawn:
+        label = f"start {start}" if len(drawn) > 1 else None
         for i, ax in enumerate(axes[:n_s]):
             ax.plot(ds["time"], states.sel(start=start).isel(state=i), lw=1.2, label=label)
         for j, ax in enumerate(axes[n_s:]):
@@ -172,8 +177,8 @@ def trajectory(ds, seed: int | None = None, path: Path | None = None) -> plt.Fig
         ax.set_ylabel(f"{ds.action[j].values!s} [{a_units[j] if j < len(a_units) else ''}]")
     for ax in axes:
         ax.grid(alpha=0.3)
-    if ds.sizes["start"] > 1:
-        axes[0].legend(fontsize=7, ncol=ds.sizes["start"])
+    if len(drawn) > 1:
+        axes[0].legend(fontsize=7, ncol=len(drawn))
     axes[-1].set_xlabel("time [s]")
     ret = float(ds["greedy_return"].sel(seed=seed).mean())
     fig.suptitle(
