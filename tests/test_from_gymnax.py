@@ -132,7 +132,7 @@ def test_an_exact_model_is_refused():
 
 def test_the_shipped_experiment_runs_and_records_the_greedy_return_over_random_starts(tmp_path):
     """The TOML as shipped, 2 seeds x 3 trials: the final policies are evaluated from the fixed
-    set of 100 random starts (gymnax's reset with experiment.start_key, the same for both seeds),
+    set of 100 random starts (gymnax's reset with experiment.start_keys, the same for both seeds),
     the summary's final greedy return is their mean, and the passive return is gymnax's own
     zero-torque return from those starts."""
     out = tmp_path / "run"
@@ -150,7 +150,7 @@ def test_the_shipped_experiment_runs_and_records_the_greedy_return_over_random_s
     )
 
     genv, gparams = gymnax.make("Pendulum-v1")
-    keys = jax.vmap(experiment.start_key)(jnp.arange(100))
+    keys = experiment.start_keys(100)
     _, starts = jax.vmap(genv.reset_env, in_axes=(0, None))(keys, gparams)
     first = np.stack([np.asarray(wrap_angle(starts.theta)), np.asarray(starts.theta_dot)], -1)
     for seed in range(2):

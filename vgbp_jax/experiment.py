@@ -81,15 +81,17 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
     return trial
 
 
-# The root of the keys of the evaluations' start states; the runs' keys come from ROOT_SEED.
-START_SEED = 1
+# The seed of the greedy evaluations' start states, apart from the runs' keys (ROOT_SEED); the
+# same as the rejax baselines' (vgbp_jax.deeprl.EVAL_KEY), so every method is evaluated from the
+# same random starts of a gymnax system.
+START_SEED = 2**31 - 1
 
 
-def start_key(start) -> jax.Array:
-    """The reset key of start state number ``start`` of the greedy evaluations: the same for
-    every seed and run, so that an environment with random starts (envs/from_gymnax.py) has a
-    fixed set of evaluation starts. The paper's systems ignore it (their starts are fixed)."""
-    return jax.random.fold_in(jax.random.PRNGKey(START_SEED), jnp.asarray(start, jnp.uint32))
+def start_keys(n: int) -> jax.Array:
+    """The reset keys of the ``n`` start states of a greedy evaluation: the same for every seed
+    and run, so that an environment with random starts (envs/from_gymnax.py) has a fixed set of
+    evaluation starts. The paper's systems ignore them (their starts are fixed)."""
+    return jax.random.split(jax.random.key(START_SEED), n)
 
 
 def make_rollout(env, agent: Agent, steps: int) -> Callable:
@@ -128,8 +130,9 @@ def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
     None): the learning curve of the policy itself, without the exploration, as [6] and public
     MLAC code report it. It starts from the trial's start state (the paper's systems: the
     manipulator's corner ``index % 4``); an environment with random starts (``test_starts``,
-    envs/from_gymnax.py) plays it from that many random starts instead, drawn from the trial's
-    key (the run's key stream), and returns their mean."""
+    envs/from_gymnax.py) plays it from that many fixed random starts instead (``start_keys``,
+    the same after every trial, for every seed and as the rejax baselines'), and returns their
+    mean."""
     learn = make_trial(env, agent, static["env.steps"])
     test = static.get("greedy_test", False)
     rollout = make_rollout(env, agent, static["env.steps"]) if test else None
@@ -138,7 +141,7 @@ def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
     def greedy_return(agent_state, key, index, hp):
         if starts == 1:  # from the learning trial's start: its reset key (make_trial)
             return jnp.sum(rollout(agent_state, hp, index, jax.random.split(key, 3)[0])[2])
-        keys = jax.random.split(jax.random.fold_in(key, 1), starts)  # apart from make_trial's
+        keys = start_keys(starts)
         rewards = jax.vmap(rollout, in_axes=(None, None, None, 0))(agent_state, hp, index, keys)[2]
         return jnp.mean(jnp.sum(rewards, axis=-1))
 
@@ -379,8 +382,9 @@ def evaluate(
         del group
         each_start = jax.vmap(rollout, in_axes=(None, None, 0, 0))
         index = jnp.arange(starts)
-        keys = jax.vmap(start_key)(index)
-        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None, None))(state, hp, index, keys)
+        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None, None))(
+            state, hp, index, start_keys(starts)
+        )
         pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
         return pol, s, a, r
 
@@ -875,10 +879,13 @@ def passive_returns(cfgs: list[dict[str, Any]]) -> list[float]:
 def _passive_program(name: str, steps: int) -> Callable:
     env, _ = envs.make(name)
     rollout = make_rollout(env, _ZeroAction(env.action_dim), steps)
-    starts = jnp.arange(getattr(env, "start_states", 1))
+    n = getattr(env, "start_states", 1)
 
     def passive(env_p):
-        rewards = jax.vmap(lambda s: rollout(None, {"env": env_p}, s, start_key(s))[2])(starts)
+        def one(start, key):
+            return rollout(None, {"env": env_p}, start, key)[2]
+
+        rewards = jax.vmap(one)(jnp.arange(n), start_keys(n))
         return jnp.mean(jnp.sum(rewards, axis=-1))
 
     return jax.jit(jax.vmap(passive))

@@ -17,8 +17,9 @@ and what the reward is. ``GymnaxPendulum`` is gymnax's ``Pendulum-v1``
 
 Starts are random: trial ``k`` starts from gymnax's reset with the trial's reset key, drawn from
 the run's key stream (so a seed's starts are the same alone, in a batch or on several devices),
-and the greedy evaluations play from ``start_states`` starts drawn with a fixed key
-(``experiment.start_key``), the same for every seed and run.
+and the greedy evaluations play from a fixed set of random starts (``experiment.start_keys``),
+the same for every seed, run and method: ``start_states`` of them for the final policies,
+``test_starts`` for the greedy test after every trial.
 
 gymnax is imported only when an environment is first used: the core package imports without it,
 and ``missing_extra`` says in one line what to install (the configuration refuses the
@@ -70,9 +71,11 @@ class FromGymnax:
     params_type: type
     state_dim: int
     action_dim: int
-    start_states = 100  # random starts (fixed key) the final greedy policies are evaluated from
-    test_starts = 5  # random starts (from the run's keys) of each trial's greedy test
-    start_long_name = "random start: gymnax's reset with the key experiment.start_key(start)"
+    # The greedy evaluations' random starts (experiment.start_keys, a fixed set; the rejax
+    # baselines' too): of the final policies, and of the greedy test after every trial
+    start_states = 100
+    test_starts = 10
+    start_long_name = "random start: gymnax's reset with the key experiment.start_keys(100)[start]"
     # gymnax's step stops gradients: an exact model (model.kind = "exact") would be all zeros
     differentiable = False
 
