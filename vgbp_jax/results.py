@@ -283,17 +283,17 @@ def greedy_summary(greedy_returns: np.ndarray, env: str) -> dict[str, list]:
     return out
 
 
-def final_greedy_summary(evaluation: Any) -> dict[str, Any]:
-    """The summary's measure of the final policies (``evaluation``: experiment.Evaluation): each
-    seed's greedy return, averaged over the evaluation's start states (one for the pendulum, the
-    four corners of the manipulator, 100 random starts of gymnax-pendulum), then its mean over
-    the seeds with the 95% interval of that mean, and the number of start states."""
-    per_seed = np.asarray(evaluation.rewards, float).sum(axis=-1).mean(axis=1)
-    mean, lo, hi = mean_ci95(per_seed[:, None], axis=0)
+def final_greedy_summary(greedy_returns: np.ndarray) -> dict[str, Any]:
+    """The summary's measure of the final policies, from their greedy returns (seed, start) from
+    each start state of the evaluation (one for the pendulum, the four corners of the
+    manipulator, 100 random starts of gymnax-pendulum): each seed's mean over the starts, then
+    its mean over the seeds with the 95% interval of that mean, and the number of starts."""
+    g = np.asarray(greedy_returns, float)
+    mean, lo, hi = mean_ci95(g.mean(axis=1)[:, None], axis=0)
     return {
         "final_greedy_return_mean": float(mean[0]),
         "final_greedy_return_ci95": _none_if_nan(np.concatenate([lo, hi])),
-        "final_greedy_starts": int(evaluation.rewards.shape[1]),
+        "final_greedy_starts": int(g.shape[1]),
     }
 
 
