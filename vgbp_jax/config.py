@@ -22,6 +22,7 @@ import numpy as np
 from vgbp_jax.approx.llr import METRICS, REDUNDANCY_RULES, REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS, WOODBURY_CHUNK
 from vgbp_jax.envs import REGISTRY as ENVS
+from vgbp_jax.envs.from_gymnax import FromGymnax, missing_extra
 
 ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
 BASELINES = ("rejax-sac", "rejax-td3", "rejax-ppo")  # rejax's deep-RL methods: vgbp_jax.deeprl
@@ -401,6 +402,7 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     env_name = flat.get("env.name", "pendulum")
     if env_name not in ENVS:
         raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
+    _check_extra(env_name)
     algorithm = flat.get("algorithm", "vgbp-lstd")
     if algorithm not in ALGORITHMS:
         known = ", ".join(ALGORITHMS + BASELINES)
@@ -417,6 +419,14 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
     cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
     _check_consistency(cfg)
     return cfg
+
+
+def _check_extra(env_name: str) -> None:
+    """An environment of another library (envs/from_gymnax.py) needs its optional extra."""
+    if issubclass(ENVS[env_name], FromGymnax):
+        problem = missing_extra()
+        if problem:
+            raise ConfigError(f"env.name: {env_name} {problem}")
 
 
 def _validate_baseline(flat: dict[str, Any]) -> dict[str, Any]:
@@ -482,6 +492,11 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
                 raise ConfigError(f"actions[{i}]: {u} lies outside [-env.a_max, env.a_max]")
     if "critic.rbf.counts" in cfg:
         _check_rbf(cfg, env)
+    if cfg.get("model.kind") == "exact" and not getattr(env, "differentiable", True):
+        raise ConfigError(
+            f"model.kind: exact needs the derivatives of {env.name}'s step, which it has not; "
+            "use llr"
+        )
     if cfg.get("critic.terminal_init") and not hasattr(env, "terminal_projection"):
         raise ConfigError(f"critic.terminal_init: {env.name} has no terminal states")
     for prefix in ("critic", "actor"):

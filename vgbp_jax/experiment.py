@@ -81,15 +81,28 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
     return trial
 
 
+# The seed of the greedy evaluations' start states, apart from the runs' keys (ROOT_SEED); the
+# same as the rejax baselines' (vgbp_jax.deeprl.EVAL_KEY), so every method is evaluated from the
+# same random starts of a gymnax system.
+START_SEED = 2**31 - 1
+
+
+def start_keys(n: int) -> jax.Array:
+    """The reset keys of the ``n`` start states of a greedy evaluation: the same for every seed
+    and run, so that an environment with random starts (envs/from_gymnax.py) has a fixed set of
+    evaluation starts. The paper's systems ignore them (their starts are fixed)."""
+    return jax.random.split(jax.random.key(START_SEED), n)
+
+
 def make_rollout(env, agent: Agent, steps: int) -> Callable:
     """A trial of ``agent``'s greedy policy (no exploration, no learning) from start state
-    ``start``: (states (steps + 1, d), actions (steps, n_a), rewards (steps,)); inert after a
-    terminal state (the state held, no reward)."""
-    key = jax.random.PRNGKey(0)  # the systems are deterministic
+    ``start``, reset with ``reset_key``: (states (steps + 1, d), actions (steps, n_a), rewards
+    (steps,)); inert after a terminal state (the state held, no reward)."""
+    key = jax.random.PRNGKey(0)  # the steps' keys: every system here steps deterministically
 
-    def rollout(agent_state, hp, start):
+    def rollout(agent_state, hp, start, reset_key):
         env_p = hp["env"]
-        obs, env_state = env.reset(key, env_p, start)
+        obs, env_state = env.reset(reset_key, env_p, start)
 
         def step(carry, _):
             obs, env_state, alive = carry
@@ -113,19 +126,30 @@ def make_rollout(env, agent: Agent, steps: int) -> Callable:
 
 def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
     """The trial of ``make_trial``; with ``static["greedy_test"]`` followed by a trial of the
-    greedy policy just learned, from the trial's start state, which changes nothing (its
-    return is the third output, else None): the learning curve of the policy itself, without
-    the exploration, as [6] and public MLAC code report it."""
+    greedy policy just learned, which changes nothing (its return is the third output, else
+    None): the learning curve of the policy itself, without the exploration, as [6] and public
+    MLAC code report it. It starts from the trial's start state (the paper's systems: the
+    manipulator's corner ``index % 4``); an environment with random starts (``test_starts``,
+    envs/from_gymnax.py) plays it from that many fixed random starts instead (``start_keys``,
+    the same after every trial, for every seed and as the rejax baselines'), and returns their
+    mean."""
     learn = make_trial(env, agent, static["env.steps"])
     test = static.get("greedy_test", False)
     rollout = make_rollout(env, agent, static["env.steps"]) if test else None
+    starts = getattr(env, "test_starts", 1)
+
+    def greedy_return(agent_state, key, index, hp):
+        if starts == 1:  # from the learning trial's start: its reset key (make_trial)
+            return jnp.sum(rollout(agent_state, hp, index, jax.random.split(key, 3)[0])[2])
+        keys = start_keys(starts)
+        rewards = jax.vmap(rollout, in_axes=(None, None, None, 0))(agent_state, hp, index, keys)[2]
+        return jnp.mean(jnp.sum(rewards, axis=-1))
 
     def trial(agent_state, key, index, hp):
         agent_state, (ret, terminated) = learn(agent_state, key, index, hp)
         if not test:
             return agent_state, (ret, terminated, None)
-        _, _, rewards = rollout(agent_state, hp, index)
-        return agent_state, (ret, terminated, jnp.sum(rewards))
+        return agent_state, (ret, terminated, greedy_return(agent_state, key, index, hp))
 
     return trial
 
@@ -356,8 +380,11 @@ def evaluate(
 
     def evaluate_batch(state, hp, group):
         del group
-        each_start = jax.vmap(rollout, in_axes=(None, None, 0))
-        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None))(state, hp, jnp.arange(starts))
+        each_start = jax.vmap(rollout, in_axes=(None, None, 0, 0))
+        index = jnp.arange(starts)
+        s, a, r = jax.vmap(each_start, in_axes=(0, 0, None, None))(
+            state, hp, index, start_keys(starts)
+        )
         pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
         return pol, s, a, r
 
@@ -852,10 +879,13 @@ def passive_returns(cfgs: list[dict[str, Any]]) -> list[float]:
 def _passive_program(name: str, steps: int) -> Callable:
     env, _ = envs.make(name)
     rollout = make_rollout(env, _ZeroAction(env.action_dim), steps)
-    starts = jnp.arange(getattr(env, "start_states", 1))
+    n = getattr(env, "start_states", 1)
 
     def passive(env_p):
-        rewards = jax.vmap(lambda s: rollout(None, {"env": env_p}, s)[2])(starts)
+        def one(start, key):
+            return rollout(None, {"env": env_p}, start, key)[2]
+
+        rewards = jax.vmap(one)(jnp.arange(n), start_keys(n))
         return jnp.mean(jnp.sum(rewards, axis=-1))
 
     return jax.jit(jax.vmap(passive))
