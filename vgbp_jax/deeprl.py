@@ -54,7 +54,6 @@ GYMNAX_NAMES = {"gymnax-pendulum": "Pendulum-v1"}  # systems that are gymnax's o
 
 EVAL_STARTS = 10  # random starts of each greedy test on a gymnax system (a fixed set)
 FINAL_EVAL_STARTS = 100  # random starts of the final policy's test on a gymnax system
-EVAL_KEY = 2**31 - 1  # the seed of those starts: the same for every run, method and trial
 
 # The fields of rejax's algorithms a user may set, with their ranges. Their defaults are rejax's
 # own; whether one is static (a shape, a loop length) or traced (vmappable) is rejax's too: its
@@ -155,10 +154,11 @@ def trial_seconds(name: str, params) -> float:
 def start_states(env, params, n: int) -> tuple[jax.Array, Any]:
     """The starts of a greedy test, as a batch of (obs, state): the engine's systems' own start
     states (one for the pendulum, four corners for the manipulator), or ``n`` random starts of a
-    gymnax system drawn from the fixed ``EVAL_KEY``."""
+    gymnax system reset with ``experiment.start_keys``: the starts the engine's own greedy
+    evaluations use, the same for every run, method and trial."""
     if isinstance(env, gx._System):
         return jax.vmap(lambda k: env.start(params, k))(jnp.arange(env.start_states))
-    keys = jax.random.split(jax.random.key(EVAL_KEY), n)
+    keys = experiment.start_keys(n)
     return jax.vmap(lambda k: env.reset_env(k, params))(keys)
 
 

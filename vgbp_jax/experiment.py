@@ -82,8 +82,8 @@ def make_trial(env, agent: Agent, steps: int) -> Callable:
 
 
 # The seed of the greedy evaluations' start states, apart from the runs' keys (ROOT_SEED); the
-# same as the rejax baselines' (vgbp_jax.deeprl.EVAL_KEY), so every method is evaluated from the
-# same random starts of a gymnax system.
+# rejax baselines (vgbp_jax.deeprl) use it too, so every method is evaluated from the same random
+# starts of a gymnax system.
 START_SEED = 2**31 - 1
 
 

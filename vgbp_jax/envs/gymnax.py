@@ -187,7 +187,9 @@ REGISTRY: dict[str, type[_System]] = {"pendulum": PendulumSwingUp, "manipulator"
 def make(name: str, **physics: Any) -> tuple[_System, Any]:
     """``(env, env_params)`` for ``name`` in "pendulum", "manipulator"; keyword arguments replace
     fields of the engine's parameters (e.g. ``steps=50``, which sets ``max_steps_in_episode``)."""
-    _, defaults = envs.make(name)  # the engine's check of the name and its parameters
+    if name not in REGISTRY:  # gymnax's own systems (gymnax-pendulum) are gymnax.make's
+        raise ValueError(f"unknown environment {name!r}; known: {', '.join(REGISTRY)}")
+    _, defaults = envs.make(name)  # the engine's check of its parameters
     params = dataclasses.replace(defaults, **physics)
     env = REGISTRY[name]()
     return env, env.params_cls(max_steps_in_episode=params.steps, physics=params)
