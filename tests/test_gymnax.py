@@ -141,8 +141,9 @@ def test_make_keeps_the_episode_length_and_the_trial_length_together():
     assert p.max_steps_in_episode == p.physics.steps == 50
     with pytest.raises(ValueError, match="max_steps_in_episode"):
         p.replace(max_steps_in_episode=60)
-    with pytest.raises(ValueError, match="unknown environment"):
-        gymnax.make("cartpole")
+    for name in ("cartpole", "gymnax-pendulum"):  # the latter is gymnax's own, not ours
+        with pytest.raises(ValueError, match="unknown environment"):
+            gymnax.make(name)
     assert jax.jit(lambda q: q)(p).max_steps_in_episode == 50  # static: survives tracing
 
 
