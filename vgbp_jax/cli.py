@@ -3,6 +3,8 @@
     vgbp run EXPERIMENT [--seeds N] [--seed S] [--trials T] [--out DIR] [--set KEY=VALUE ...]
                         [--devices D] [--x64] [--no-progress] [--no-cache] [--force]
     vgbp sweep SWEEP [--out DIR] [--devices D] [--memory-gb G] [--x64] [--no-progress] [--force]
+                     [--processes N | --distributed [--coordinator HOST:PORT --num-processes N
+                                                     --process-id I]]
     vgbp plot DIR [DIR ...] [--out FILE] [--seed S]
     vgbp bench [--quick] [--json FILE] [--plot FILE] [--experiments NAME ...] [--devices D]
 
@@ -134,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
     sweep.add_argument("--force", action="store_true", help="redo a finished or different sweep")
+    from vgbp_jax import distributed
+
+    distributed.add_arguments(sweep)
     from vgbp_jax import bench
 
     bench.add_arguments(
@@ -213,7 +218,27 @@ def _read_run(folder: Path):
 
 
 def cmd_sweep(args) -> int:
-    from vgbp_jax import files
+    from vgbp_jax import distributed, files
+    from vgbp_jax import sweep as sweeps
+
+    problem = distributed.argument_problem(args)
+    if problem:
+        raise UsageError(problem)
+    if args.distributed:
+        return _shared_sweep(args, distributed.start(args))
+    spec, out = _checked_sweep(args)
+    if args.processes is not None:
+        return distributed.launch(args, out, _error_line)
+    progress = _SweepProgress(spec, args.no_progress)
+    groups = sweeps.layout(spec, progress.on_trial)
+    with files.locked(out):
+        resume = _prepared_out(args, spec, groups, out)
+        res = progress.run(spec, out, groups, resume)
+        return _written_sweep(spec, res, out)
+
+
+def _checked_sweep(args):
+    """The sweep file read and every point checked, and its folder (read only): (sweep, out)."""
     from vgbp_jax import sweep as sweeps
 
     spec = sweeps.load(args.sweep, devices=args.devices or 0, memory_gb=args.memory_gb)
@@ -221,70 +246,152 @@ def cmd_sweep(args) -> int:
     sweeps.check_out(out, spec, args.force)
     _setup_jax(args)
     _check_sweep(spec)
+    return spec, out
 
-    bar = None
 
-    def plan(total: int) -> None:
-        nonlocal bar
-        if not args.no_progress and total:
-            bar = _progress_bar(total, spec.name)
+def _prepared_out(args, spec, groups, out: Path):
+    """The folder held (``files.locked``) made ready: checked again, now that no other command
+    writes there; the chunks to reuse found (damaged ones removed, to be computed again); the
+    marker of the sweep written. Returns the ``sweep.Resume``."""
+    from vgbp_jax import sweep as sweeps
 
-    trials = spec.points[0].cfg["trials"]
-    base = 0  # chunk-trials of the chunks finished so far
+    sweeps.check_out(out, spec, args.force)
+    resume = sweeps.Resume(set(), [], []) if args.force else sweeps.scan(spec, groups, out)
+    for path, why in resume.damaged:
+        print(f"{PROG}: damaged chunk computed again: {why}", file=sys.stderr)
+        path.unlink(missing_ok=True)
+    resume.damaged.clear()
+    sweeps.prepare_out(out, spec, args.force)
+    return resume
 
-    def on_trial(done, total) -> None:  # trials done of the chunk of runs being computed
-        if bar is not None:
-            bar.update(max(0, base + int(done) - bar.n))
 
-    def on_chunk(done: int, total: int, computed: bool) -> None:
-        nonlocal base
-        base += trials if computed else 0
-        if bar is not None:
-            bar.update(max(0, base - bar.n))
-            bar.set_postfix_str(f"points {done}/{total}")
+class _SweepProgress:
+    """A sweep's progress bar over the trials of the chunks it computes (none if ``off``)."""
 
-    def on_compiled() -> None:  # the compilation's time left out of the bar's rate
-        if bar is not None:
-            bar.unpause()
+    def __init__(self, spec, off: bool, desc: str | None = None):
+        self.bar, self.off, self.desc = None, off, desc or spec.name
+        self.trials = spec.points[0].cfg["trials"]
+        self.base = 0  # chunk-trials of the chunks finished so far
+        self.on_trial = None if off else self._on_trial
 
-    groups = sweeps.layout(spec, None if args.no_progress else on_trial)
-    with files.locked(out):
-        sweeps.check_out(out, spec, args.force)  # again, now that no other command writes there
-        resume = sweeps.Resume(set(), [], []) if args.force else sweeps.scan(spec, groups, out)
-        for _, why in resume.damaged:
-            print(f"{PROG}: damaged chunk computed again: {why}", file=sys.stderr)
-        sweeps.prepare_out(out, spec, args.force)
+    def plan(self, total: int) -> None:
+        if not self.off and total:
+            self.bar = _progress_bar(total, self.desc)
+
+    def _on_trial(self, done, total) -> None:  # trials done of the chunk being computed
+        if self.bar is not None:
+            self.bar.update(max(0, self.base + int(done) - self.bar.n))
+
+    def on_chunk(self, done: int, total: int, computed: bool) -> None:
+        self.base += self.trials if computed else 0
+        if self.bar is not None:
+            self.bar.update(max(0, self.base - self.bar.n))
+            self.bar.set_postfix_str(f"points {done}/{total}")
+
+    def on_compiled(self) -> None:  # the compilation's time left out of the bar's rate
+        if self.bar is not None:
+            self.bar.unpause()
+
+    def run(self, spec, out: Path, groups, resume, share=None):
+        """``sweep.run`` with this bar."""
+        from vgbp_jax import sweep as sweeps
+
         try:
-            res = sweeps.run(
+            return sweeps.run(
                 spec,
                 out,
-                on_chunk=on_chunk,
-                plan=plan,
-                on_compiled=on_compiled,
+                on_chunk=self.on_chunk,
+                plan=self.plan,
+                on_compiled=self.on_compiled,
                 groups=groups,
                 resume=resume,
+                share=share,
             )
         finally:
-            if bar is not None:
-                bar.close()
-        bad = _nonfinite(res.returns, res.nonfinite)
-        if bad is not None:
-            p, s, t = bad
-            what = _nonfinite_what(res.returns, res.nonfinite, bad, spec.points[p].cfg)
-            print(
-                f"{PROG}: error: {spec.name}: non-finite {what} at point {p}, seed {s}, trial "
-                f"{t + 1}; no index written",
-                file=sys.stderr,
-            )
-            return 1
-        index = sweeps.write(spec, res, out)
+            if self.bar is not None:
+                self.bar.close()
+            self.bar = None
+
+
+def _written_sweep(spec, res, out: Path, by: str = "") -> int:
+    """The sweep's files written from its results, and its line; status 1 and no files if a
+    number is not finite."""
+    from vgbp_jax import sweep as sweeps
+
+    bad = _nonfinite(res.returns, res.nonfinite)
+    if bad is not None:
+        p, s, t = bad
+        what = _nonfinite_what(res.returns, res.nonfinite, bad, spec.points[p].cfg)
+        print(
+            f"{PROG}: error: {spec.name}: non-finite {what} at point {p}, seed {s}, trial "
+            f"{t + 1}; no index written",
+            file=sys.stderr,
+        )
+        return 1
+    index = sweeps.write(spec, res, out)
     print(
         f"{spec.name}: {len(spec.points)} points x {spec.seeds} seeds in {index['programs']} "
         f"program(s); compile {res.compile_seconds:.1f} s, run {res.run_seconds:.1f} s, "
         f"{res.seed_steps_per_second:,.0f} seed-steps/s; {res.computed_chunks} chunk(s) "
-        f"computed, {res.reused_chunks} reused; wrote {out}"
+        f"computed{by}, {res.reused_chunks} reused; wrote {out}"
     )
     return 0
+
+
+def _shared_sweep(args, session) -> int:
+    """This process's part of a sweep shared by processes (``vgbp_jax.distributed``): every
+    process checks what it was started with and they agree on it, before anything is computed
+    or written; process 0 holds and prepares the folder; each computes its share of the chunks;
+    once all have, process 0 gathers them (computing any run still missing, as a resume does)
+    and writes the sweep's files."""
+    import dataclasses
+
+    from vgbp_jax import config, distributed, files
+    from vgbp_jax import sweep as sweeps
+
+    main, n = session.process == 0, session.processes
+    with contextlib.ExitStack() as held:
+        problem, parts, resume = None, dict.fromkeys(distributed.DIFFERENT), None
+        try:
+            spec, out = _checked_sweep(args)
+            desc = f"{spec.name} (process 0 of {n})"
+            progress = _SweepProgress(spec, args.no_progress or not main, desc)
+            groups = sweeps.layout(spec, progress.on_trial, shared=True)
+            parts = distributed.started_with(spec, groups, out, args.force)
+            if main:
+                held.enter_context(files.locked(out))
+                resume = _prepared_out(args, spec, groups, out)
+        except (UsageError, config.ConfigError, files.FolderBusy) as exc:
+            problem = str(exc)
+        session.agree(problem, parts)
+        session.agree(None if main else distributed.folder_problem(out, spec.digest()), {})
+        if resume is None:  # the folder is process 0's to change: only read here
+            resume = sweeps.scan(spec, groups, out)
+            resume.damaged.clear()
+        own = progress.run(spec, out, groups, resume, session.share)
+        session.finish()
+        if not main:
+            print(
+                f"{spec.name}: process {session.process} of {n}: {own.computed_chunks} chunk(s) "
+                f"computed, run {own.run_seconds:.1f} s"
+            )
+            return 0
+        everything = sweeps.scan(spec, groups, out)
+        for _, why in everything.damaged:
+            print(f"{PROG}: damaged chunk computed again: {why}", file=sys.stderr)
+        res = sweeps.run(spec, out, groups=groups, resume=everything)  # anything still missing
+        res = dataclasses.replace(
+            res,
+            programs=own.programs + res.programs,
+            compile_seconds=own.compile_seconds + res.compile_seconds,
+            computed_chunks=len(everything.chunks) - len(resume.chunks) + res.computed_chunks,
+            reused_chunks=len(resume.chunks),
+        )
+        return _written_sweep(spec, res, out, f" by {n} processes")
+
+
+def _error_line(line: str) -> None:
+    print(f"{PROG}: error: {line}", file=sys.stderr)
 
 
 def _check_sweep(spec) -> None:
@@ -680,7 +787,10 @@ def _main(argv: list[str] | None) -> int:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
         return _usage_error(exc)
-    host_devices(getattr(args, "devices", None) or 0)
+    from vgbp_jax import distributed
+
+    distributed.pin_to_cores()  # in a process of ``vgbp sweep --processes``: before JAX starts
+    host_devices(getattr(args, "devices", None) or distributed.default_devices(args))
     from vgbp_jax import config, files  # config imports JAX: after the device flag is set
 
     commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}

@@ -255,7 +255,7 @@ def device_of(part: Any):
     """The device of a share: where its arrays are (host arrays go to the default device)."""
     placed = [x for x in jax.tree.leaves(part) if isinstance(x, jax.Array)]
     if not placed:
-        return jax.devices()[0]
+        return jax.local_devices()[0]
     (device,) = placed[0].devices()
     return device
 

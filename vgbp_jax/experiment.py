@@ -289,7 +289,9 @@ def build(
 
         return in_micro_batches(one, micro, state, trial_keys, hp)
 
-    chosen = tuple(jax.devices()[:devices]) if devices > 1 else ()
+    # This process's own devices: under the multi-process runtime (vgbp_jax.distributed)
+    # ``jax.devices()`` also lists the other processes' devices, which it cannot run on.
+    chosen = tuple(jax.local_devices()[:devices]) if devices > 1 else ()
     return Program(
         static,
         env,
@@ -384,7 +386,9 @@ def evaluate(
 
 
 def available_devices() -> int:
-    return len(jax.devices())
+    """The devices this process can run on (one process's share under the multi-process
+    runtime)."""
+    return len(jax.local_devices())
 
 
 def wait(x: jax.Array, poll: float = 0.05) -> None:

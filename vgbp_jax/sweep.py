@@ -363,8 +363,19 @@ def scan(sweep: Sweep, groups: list[Group], out: Path) -> Resume:
     return resume
 
 
-def layout(sweep: Sweep, on_trial: Callable[[int, int], None] | None = None) -> list[Group]:
-    """Each program's points, built program, chunk size and devices."""
+SHARED_MICRO_BATCHES = 2  # micro-batches per device in a chunk of a sweep shared by processes
+
+
+def layout(
+    sweep: Sweep, on_trial: Callable[[int, int], None] | None = None, shared: bool = False
+) -> list[Group]:
+    """Each program's points, built program, chunk size and devices.
+
+    ``shared``: for a sweep whose chunks processes share (``run``'s ``share``), chunks of at
+    most ``SHARED_MICRO_BATCHES`` micro-batches per device, so that every process gets several
+    and a process that dies loses little. The size depends on the devices of a process, never
+    on the number of processes; with ``micro_batch = 0`` it stays as without sharing, since the
+    numbers then depend on the runs computed together."""
     groups = []
     n_seeds = sweep.seeds
     for g, pts in enumerate(programs(sweep)):
@@ -372,9 +383,41 @@ def layout(sweep: Sweep, on_trial: Callable[[int, int], None] | None = None) -> 
         devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
         prog = experiment.build(static, on_trial, devices)
         size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
+        micro = pts[0].cfg.get("micro_batch", 0)
+        if shared and micro:
+            size = min(size, SHARED_MICRO_BATCHES * micro * devices)
         size += (-size) % devices
         groups.append(Group(g, pts, prog, size, devices))
     return groups
+
+
+def chunk_rows(
+    groups: list[Group], todo: list[np.ndarray], n_seeds: int, share: tuple[int, int] | None
+) -> list[list[np.ndarray]]:
+    """Per group, the rows (in its run order) of each chunk to compute: ``todo``'s runs cut into
+    chunks of the group's size.
+
+    ``share`` = (process, processes): only this process's chunks. The chunks are then cut from
+    the group's whole run order (chunk k holds runs k * size .. (k + 1) * size - 1, those of them
+    still to do), numbered over all groups, and chunk k is process k % processes's: which
+    process computes which run depends on the sweep alone, not on the chunks each process found
+    when it started (a run found by one process and not by another is at most computed twice,
+    with the same numbers, never left out)."""
+    pairs = list(zip(groups, todo, strict=True))
+    if share is None:
+        return [[left[lo : lo + g.size] for lo in range(0, len(left), g.size)] for g, left in pairs]
+    process, processes = share
+    out, number = [], 0
+    for g, left in pairs:
+        blocks = -(-len(g.points) * n_seeds // g.size)
+        mine = []
+        for k in range(blocks):
+            rows = left[(left >= k * g.size) & (left < (k + 1) * g.size)]
+            if (number + k) % processes == process and len(rows):
+                mine.append(rows)
+        out.append(mine)
+        number += blocks
+    return out
 
 
 def _chunk_path(out: Path, group: int, point: np.ndarray, seed: np.ndarray) -> Path:
@@ -392,6 +435,7 @@ def run(
     on_compiled: Callable[[], None] | None = None,
     groups: list[Group] | None = None,
     resume: Resume | None = None,
+    share: tuple[int, int] | None = None,
 ) -> SweepResult:
     """Run every (point, seed) of ``sweep``, reusing the runs of the chunks in ``out/chunks``
     whose identity matches (``scan``; ``groups`` and ``resume`` if already made, as ``vgbp
@@ -403,6 +447,9 @@ def run(
     progress bar), ``on_trial(done, trials)`` as a chunk's trials progress, and
     ``on_chunk(points_done, points, computed)`` after each chunk, computed or reused, and
     ``on_compiled()`` after each program is compiled (or loaded), before it runs.
+
+    ``share`` = (process, processes): compute only this process's chunks (``chunk_rows``) of a
+    sweep that several processes share; the result then holds NaN for the others' runs.
     """
     n_seeds, trials = sweep.seeds, sweep.points[0].cfg["trials"]
     first_seed = sweep.points[0].cfg["seed"]
@@ -422,8 +469,9 @@ def run(
         # run r of the group is (point r // n_seeds, seed r % n_seeds)
         runs = itertools.product((p.index for p in g.points), seeds.tolist())
         todo.append(np.array([r for r, run in enumerate(runs) if run not in resume.found], int))
+    chunks = chunk_rows(groups, todo, n_seeds, share)
     if plan is not None:
-        plan(trials * sum(-(-len(t) // g.size) for g, t in zip(groups, todo, strict=True)))
+        plan(trials * sum(len(c) for c in chunks))
 
     def store(chunk: Chunk, rows) -> None:
         p, s = chunk.point[rows], chunk.seed[rows] - first_seed
@@ -442,7 +490,7 @@ def run(
     compiled_programs, compile_s, run_s = 0, 0.0, 0.0
     point_seconds = np.zeros(n_points)
     computed = 0
-    for g, left in zip(groups, todo, strict=True):
+    for g, rows_of_chunks in zip(groups, chunks, strict=True):
         members = {p.index for p in g.points}
         group_s = 0.0
         for chunk in resume.chunks:
@@ -456,8 +504,7 @@ def run(
         seed_of = np.tile(seeds, len(g.points))
         hp_all = experiment.stack_hp([experiment.batch_hp(p.cfg, n_seeds) for p in g.points])
         compiled = None
-        for lo in range(0, len(left), g.size):
-            rows = left[lo : lo + g.size]
+        for rows in rows_of_chunks:
             hp = jax.tree.map(lambda x: x[rows], hp_all)  # noqa: B023
             res, compiled_now = experiment.run_batch(
                 g.prog,
