@@ -1,6 +1,13 @@
-"""A tiny sweep for the tests of provenance and resume, and their one-line error check."""
+"""A tiny sweep for the tests of provenance, resume and shared sweeps, their one-line error check,
+and what they compare."""
 
 from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vgbp_jax import results
 
 TINY = """
 [sweep]
@@ -21,3 +28,13 @@ def one_error_line(err: str) -> str:
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vgbp: error:"), err
     return lines[0]
+
+
+def nc_bytes(out: Path) -> bytes:
+    """The numbers of a sweep's results.nc, as bytes: equal means bitwise equal."""
+    ds = results.open_checked(out / "results.nc")
+    return b"".join(np.ascontiguousarray(ds[k].values).tobytes() for k in ("returns", "terminated"))
+
+
+def chunk_files(out: Path) -> list[Path]:
+    return sorted((out / "chunks").glob("*.npz"))

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import pytest
 from clihelp import run_main
-from sweephelp import TINY, one_error_line
+from sweephelp import TINY, chunk_files, nc_bytes, one_error_line
 
 from vgbp_jax import provenance, results
 
@@ -53,16 +53,6 @@ def float32_after():
 
 def sweep(path: Path, out: Path, *args: str) -> tuple[int, str, str]:
     return run_main(["sweep", str(path), "--out", str(out), "--no-progress", *args])
-
-
-def nc_bytes(out: Path) -> bytes:
-    """The numbers of a sweep's results.nc, as bytes: equal means bitwise equal."""
-    ds = results.open_checked(out / "results.nc")
-    return b"".join(np.ascontiguousarray(ds[k].values).tobytes() for k in ("returns", "terminated"))
-
-
-def chunk_files(out: Path) -> list[Path]:
-    return sorted((out / "chunks").glob("*.npz"))
 
 
 def interrupted(tiny: Path, out: Path, *args: str, keep: int = 1) -> list[Path]:

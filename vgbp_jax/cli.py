@@ -232,7 +232,8 @@ def cmd_sweep(args) -> int:
     progress = _SweepProgress(spec, args.no_progress)
     groups = sweeps.layout(spec, progress.on_trial)
     with files.locked(out):
-        resume = _prepared_out(args, spec, groups, out)
+        resume = _found_chunks(args, spec, groups, out)
+        _prepare_out(args, spec, out, resume)
         res = progress.run(spec, out, groups, resume)
         return _written_sweep(spec, res, out)
 
@@ -249,20 +250,25 @@ def _checked_sweep(args):
     return spec, out
 
 
-def _prepared_out(args, spec, groups, out: Path):
-    """The folder held (``files.locked``) made ready: checked again, now that no other command
-    writes there; the chunks to reuse found (damaged ones removed, to be computed again); the
-    marker of the sweep written. Returns the ``sweep.Resume``."""
+def _found_chunks(args, spec, groups, out: Path):
+    """With the folder held (``files.locked``): checked again, now that no other command writes
+    there, and the chunks to reuse found (reads only). Returns the ``sweep.Resume``."""
     from vgbp_jax import sweep as sweeps
 
     sweeps.check_out(out, spec, args.force)
-    resume = sweeps.Resume(set(), [], []) if args.force else sweeps.scan(spec, groups, out)
+    return sweeps.Resume(set(), [], []) if args.force else sweeps.scan(spec, groups, out)
+
+
+def _prepare_out(args, spec, out: Path, resume) -> None:
+    """The held folder made ready: the damaged chunks removed (to be computed again), the
+    marker of the sweep written (with --force, an earlier sweep's files removed first)."""
+    from vgbp_jax import sweep as sweeps
+
     for path, why in resume.damaged:
         print(f"{PROG}: damaged chunk computed again: {why}", file=sys.stderr)
         path.unlink(missing_ok=True)
     resume.damaged.clear()
     sweeps.prepare_out(out, spec, args.force)
-    return resume
 
 
 class _SweepProgress:
@@ -350,7 +356,7 @@ def _shared_sweep(args, session) -> int:
     from vgbp_jax import sweep as sweeps
 
     main, n = session.process == 0, session.processes
-    with contextlib.ExitStack() as held:
+    with contextlib.ExitStack() as held:  # process 0 holds the folder until the sweep is written
         problem, parts, resume = None, dict.fromkeys(distributed.DIFFERENT), None
         try:
             spec, out = _checked_sweep(args)
@@ -360,10 +366,23 @@ def _shared_sweep(args, session) -> int:
             parts = distributed.started_with(spec, groups, out, args.force)
             if main:
                 held.enter_context(files.locked(out))
-                resume = _prepared_out(args, spec, groups, out)
+                resume = _found_chunks(args, spec, groups, out)
         except (UsageError, config.ConfigError, files.FolderBusy) as exc:
             problem = str(exc)
-        session.agree(problem, parts)
+        session.agree(problem, parts)  # nothing written before every process agreed
+        unwritable = None
+        if main:
+            try:
+                _prepare_out(args, spec, out, resume)
+            except OSError as exc:
+                unwritable = exc
+        try:
+            session.agree(f"{out}: {unwritable}" if unwritable else None, {})
+        except config.ConfigError:
+            if unwritable:  # said as a file that cannot be written is, status 1
+                raise unwritable from None
+            raise
+        # Process 0 has prepared the folder: every process must see it.
         session.agree(None if main else distributed.folder_problem(out, spec.digest()), {})
         if resume is None:  # the folder is process 0's to change: only read here
             resume = sweeps.scan(spec, groups, out)

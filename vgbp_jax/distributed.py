@@ -39,6 +39,8 @@ from vgbp_jax.config import ConfigError
 # sweep, not a fault (a dead process is found by its missing heartbeats instead).
 SHUTDOWN_SECONDS = 30 * 86400
 MESSAGE_BYTES = 1024  # the longest refusal a process tells the others
+HASH_BYTES = 16  # of each thing the processes agree on
+PARTS_BYTES = 16 * HASH_BYTES  # room for that many of them
 COORDINATOR = re.compile(r"^(?P<host>[^\s:]+|\[[0-9a-fA-F:]+\]):(?P<port>[0-9]{1,5})$")
 BY_HAND = ("coordinator", "num_processes", "process_id")
 
@@ -120,25 +122,37 @@ class Session:
         import numpy as np
         from jax.experimental import multihost_utils
 
-        text = np.zeros(MESSAGE_BYTES, np.uint8)
-        said = (problem or "").encode()[:MESSAGE_BYTES]
-        text[: len(said)] = np.frombuffer(said, np.uint8)
-        hashes = np.array([_hash(value) for value in parts.values()], np.int64)
-        texts = multihost_utils.process_allgather(text)
-        every = multihost_utils.process_allgather(hashes).reshape(self.processes, len(parts))
-        if problem:
-            raise ConfigError(problem)
+        # One array of bytes: the same type in every process, float64 (--x64) or not.
+        said = (problem or "").encode()[:MESSAGE_BYTES].ljust(MESSAGE_BYTES, b"\0")
+        # Of one length, whatever the parts: processes of other versions still meet here.
+        hashed = b"".join(_hash(value) for value in parts.values()).ljust(PARTS_BYTES, b"\0")
+        every = multihost_utils.process_allgather(np.frombuffer(said + hashed, np.uint8))
+        texts = every[:, :MESSAGE_BYTES]
+        hashes = every[:, MESSAGE_BYTES:].reshape(self.processes, -1, HASH_BYTES)
+        refusal = problem or self._refusal(texts, hashes, list(parts))
+        if refusal:
+            # Every process refuses here, together: leave the runtime together too, or the
+            # first to leave would end the others (the runtime's health check) mid-sentence.
+            self.finish()
+            raise ConfigError(refusal)
+
+    def _refusal(self, texts, every, names: list[str]) -> str | None:
+        """Another process's refusal, or the first part it was started with otherwise."""
+        import numpy as np
+
         for i, row in enumerate(texts):
             if row.any():
                 said = bytes(row[row != 0]).decode(errors="replace")
-                raise ConfigError(f"process {i} of {self.processes} refused the sweep: {said}")
-        for j, name in enumerate(parts):
-            other = int(np.argmax(every[:, j] != every[self.process, j]))
-            if every[other, j] != every[self.process, j]:
-                raise ConfigError(
+                return f"process {i} of {self.processes} refused the sweep: {said}"
+        for j, name in enumerate(names):
+            differs = (every[:, j] != every[self.process, j]).any(axis=1)
+            other = int(np.argmax(differs))
+            if differs[other]:
+                return (
                     f"process {other} of {self.processes} was started with {DIFFERENT[name]} "
                     f"than process {self.process}: start every process with the same command"
                 )
+        return None
 
     def finish(self) -> None:
         """Wait until every process has computed its share (the runtime's shutdown barrier)."""
@@ -149,7 +163,8 @@ class Session:
 
 DIFFERENT = {  # what a difference of each part of ``started_with`` means, in words
     "sweep": "another sweep file or other settings",
-    "identity": "another version of the package or its libraries, or another precision (--x64)",
+    "precision": "another precision (--x64)",
+    "code": "another version of the package (its source) or of its libraries",
     "layout": "another chunk layout (--memory-gb, or another number of devices per process)",
     "out": "another --out",
     "force": "another --force",
@@ -162,18 +177,20 @@ def started_with(spec, groups, out: Path, force: bool) -> dict[str, Any]:
     from vgbp_jax import provenance
 
     layout = [(g.size, g.devices, [p.index for p in g.points]) for g in groups]
+    identity = provenance.identity()
     return {
         "sweep": spec.digest(),
-        "identity": provenance.identity(),
+        "precision": identity.pop("precision"),
+        "code": identity,
         "layout": layout,
         "out": str(Path(out).resolve()),
         "force": force,
     }
 
 
-def _hash(value: Any) -> int:
+def _hash(value: Any) -> bytes:
     text = json.dumps(value, sort_keys=True, default=str)
-    return int(hashlib.sha256(text.encode()).hexdigest()[:15], 16)
+    return hashlib.sha256(text.encode()).digest()[:HASH_BYTES]
 
 
 def start(args) -> Session:
@@ -298,7 +315,11 @@ class _Relay(threading.Thread):
 
     def show(self, data: bytes) -> None:
         if self.on and data:
-            self.target.buffer.write(data)
+            binary = getattr(self.target, "buffer", None)  # none where a caller captures text
+            if binary is None:
+                self.target.write(data.decode(errors="replace"))
+            else:
+                binary.write(data)
             self.target.flush()
         self.tail = (self.tail + data)[-4096:]
 
