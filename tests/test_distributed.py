@@ -12,11 +12,13 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from clihelp import run_main
 from sweephelp import TINY, chunk_files, nc_bytes, one_error_line
@@ -79,19 +81,31 @@ def test_two_processes_give_the_numbers_of_one_process_exactly(tiny, reference, 
     assert not (out / files.LOCK_NAME).exists()  # released by process 0
 
 
-def by_hand(path: Path, out: Path, process: int, port: int, *args: str) -> subprocess.Popen:
-    """Process ``process`` of two of ``vgbp sweep --distributed``, started by hand."""
+def started(path: Path, out: Path, *args: str, env: dict | None = None) -> subprocess.Popen:
+    """``vgbp sweep --distributed`` in a fresh process with one host device (on any core)."""
     argv = [sys.executable, "-m", "vgbp_jax.cli", "sweep", str(path), "--out", str(out)]
-    argv += ["--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-    env = distributed.child_env(distributed.cores()[:1])  # one host device, on any core
-    del env[distributed.CORES_VARIABLE]
+    base = distributed.child_env(distributed.cores()[:1])
+    del base[distributed.CORES_VARIABLE]
     return subprocess.Popen(
-        [*argv, "--process-id", str(process), "--no-progress", *args],
-        env=env,
+        [*argv, "--distributed", "--no-progress", *args],
+        env=base | (env or {}),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def by_hand(path: Path, out: Path, process: int, port: int, *args: str) -> subprocess.Popen:
+    """Process ``process`` of two, started by hand."""
+    where = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    return started(path, out, *where, "--process-id", str(process), *args)
+
+
+def slurm_task(path: Path, out: Path, process: int, job: int, *args: str) -> subprocess.Popen:
+    """Task ``process`` of two of a SLURM job step on this machine, as ``srun`` starts it."""
+    env = dict(SLURM_JOB_ID=str(job), SLURM_STEP_NODELIST="localhost", SLURM_NTASKS="2")
+    env |= dict(SLURM_PROCID=str(process), SLURM_LOCALID=str(process))
+    return started(path, out, *args, env=env)
 
 
 @pytest.mark.parametrize(
@@ -123,6 +137,40 @@ def test_processes_started_differently_refuse_in_one_line(tiny, tmp_path, other,
     assert f"process 1 of 2 was started with {says}" in line
     assert f"process 0 of 2 was started with {says}" in one_error_line(ends[1][1])
     assert not out.exists()
+
+
+SLURM_PORTS = 65535 - 2**12 + 1  # JAX's port under SLURM: this + the job's number % 4096
+
+
+def free_slurm_port() -> int:
+    for port in np.random.default_rng().permutation(2**12) + SLURM_PORTS:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", int(port)))
+            except OSError:
+                continue
+            return int(port)
+    raise AssertionError("no free port for a SLURM job here")
+
+
+def test_the_processes_of_a_slurm_job_find_each_other(tiny, tmp_path):
+    """No coordinator given: JAX's runtime finds the processes in SLURM's variables (here two
+    tasks on this machine, one started with another memory budget, so that both refuse in one
+    line once they have met, before anything is compiled)."""
+    out = tmp_path / "out"
+    job = free_slurm_port() - SLURM_PORTS  # the job whose port JAX derives is a free one
+    procs = [slurm_task(tiny, out, 0, job), slurm_task(tiny, out, 1, job, *SMALL_CHUNKS)]
+    ends = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [2, 2], ends
+    assert "process 1 of 2 was started with another chunk layout" in one_error_line(ends[0][1])
+    assert not out.exists()
+
+
+def test_distributed_without_a_launcher_or_a_coordinator_is_refused(tiny, tmp_path):
+    proc = started(tiny, tmp_path / "out")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "no launcher (SLURM, Open MPI) found" in one_error_line(err)
+    assert not (tmp_path / "out").exists()
 
 
 @needs_two_cores

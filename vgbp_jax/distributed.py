@@ -8,7 +8,7 @@ and process 0 writes the sweep's files once every chunk is there, as a one-proce
 ``vgbp sweep SWEEP --processes N`` starts N such processes on this machine (``launch``).
 
 Why no collective beyond the start: runs are independent, so the processes need to agree only
-on what they compute (``Session.agree``, two small all-gathers when they start: the sweep, the
+on what they compute (``Session.agree``: small all-gathers when they start, of the sweep, the
 code, the chunk layout and the folder, and whether any process refused). The end is
 ``jax.distributed.shutdown``, whose barrier waits as long as the slowest process computes
 (``SHUTDOWN_SECONDS``), where a collective's own timeout might not; a process that dies is

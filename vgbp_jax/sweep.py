@@ -28,6 +28,10 @@ interrupted sweep rerun with the same ``--out`` reuses the runs of the chunks wh
 matches, found by their recorded (point, seed), computes only the missing runs and ends with the
 same files; a chunk made otherwise is refused (docs/provenance.md). Every chunk of a program is
 padded to the same number of runs, so a program is compiled once.
+
+Several processes may share a sweep's chunks (``run``'s ``share``; ``vgbp sweep --distributed``,
+see ``vgbp_jax.distributed`` and docs/distributed.md): each computes its own chunks into the
+shared folder, and one gathers them as a resume does.
 """
 
 from __future__ import annotations
