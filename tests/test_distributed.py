@@ -31,7 +31,7 @@ needs_two_cores = pytest.mark.skipif(
 )
 # Longer trials and more seeds: six chunks of about a second each, so a kill lands mid-way.
 LONGER = TINY.replace("seeds = 2", "seeds = 4").replace("trials = 4", "trials = 40")
-TIMING_KEYS = {"seed_steps_per_second", "summary"}  # of an index entry: what may differ
+TIMING_KEYS = {"seed_steps_per_second"}  # of an index entry: the one that may differ
 
 
 @pytest.fixture(scope="module")
