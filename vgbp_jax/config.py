@@ -23,7 +23,7 @@ from vgbp_jax.approx.llr import METRICS, REDUNDANCY_RULES, REPLACEMENT_RULES
 from vgbp_jax.approx.lstd import SOLVERS, WOODBURY_CHUNK
 from vgbp_jax.envs import REGISTRY as ENVS
 
-ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa")
+ALGORITHMS = ("vgbp-lstd", "vgbp-llr", "mlac", "mlac-lstd", "sarsa", "vgbp-plan")
 RATE_SCHEDULES = ("constant", "polynomial")
 
 
@@ -271,6 +271,24 @@ def _mlac_actor() -> dict[str, Setting]:
     }
 
 
+def _plan_settings() -> dict[str, Setting]:
+    """The H-step planner of ``vgbp-plan`` (agents/plan.py, agents/ilqr.py; not in the paper)."""
+    return {
+        "plan.horizon": Setting("int", 10, static=True, lo=1, hi=1000, doc="H, steps planned"),
+        "plan.iterations": Setting(
+            "int", 1, static=True, lo=1, hi=1000, doc="iLQR iterations per step (warm-started)"
+        ),
+        "plan.cold_iterations": Setting(
+            "int", 3, static=True, lo=1, hi=1000, doc="iLQR iterations of the greedy policy"
+        ),
+        "plan.step": Setting("float", 1.0, lo=0.0, hi=1.0, lo_open=True, doc="iLQR step size"),
+        "plan.regularisation": Setting("float", 0.0, **NONNEGATIVE, doc="mu added to -Q_uu"),
+        "plan.curvature": Setting(
+            "float", 1.0, lo=0.0, hi=1.0, doc="weight of V's Hessian in the terminal expansion"
+        ),
+    }
+
+
 def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
     """The keys of one algorithm, with the paper's pendulum values as defaults."""
     if algorithm == "vgbp-lstd":  # LSTD(lambda) over a normalised RBF grid, eqs. (36)-(39)
@@ -286,6 +304,9 @@ def _algorithm_settings(algorithm: str) -> dict[str, Setting]:
         return {**_llr_critic(), **_mlac_actor(), **_model_settings(), **_gaussian_exploration()}
     if algorithm == "mlac-lstd":  # MLAC's actor with VGBP-LSTD's critic (Section VII ablation)
         return {**_lstd_critic(), **_mlac_actor(), **_model_settings(), **_gaussian_exploration()}
+    if algorithm == "vgbp-plan":  # beyond the paper: VGBP-LSTD's learning, H-step planning
+        model = {k: v for k, v in _model_settings().items() if k != "model.query_action"}
+        return {**_lstd_critic(), **model, **_gaussian_exploration(), **_plan_settings()}
     if algorithm == "sarsa":  # Section III-A and VI-A.3, eqs. (10)-(14), (43)
         return {
             "critic.lambda": Setting("float", 0.85, lo=0.0, hi=1.0, doc="trace decay"),

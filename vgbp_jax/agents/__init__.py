@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from vgbp_jax.agents import mlac, sarsa, vgbp
+from vgbp_jax.agents import mlac, plan, sarsa, vgbp
 from vgbp_jax.agents.base import Agent, Transition
 
 BUILDERS = {
@@ -13,6 +13,7 @@ BUILDERS = {
     "mlac": mlac.make,
     "mlac-lstd": mlac.make,  # MLAC's actor with VGBP-LSTD's critic (the Section VII ablation)
     "sarsa": sarsa.make,
+    "vgbp-plan": plan.make,  # beyond the paper: H-step planning through the learned model
 }
 
 

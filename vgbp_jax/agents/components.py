@@ -35,6 +35,8 @@ class ProcessModel(NamedTuple):
     insert: Callable[[llr.LLRMemory, Transition, Any, Any], llr.LLRMemory]
     input_jacobian: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], jax.Array]
     predict: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
+    # (s_{k+1} predicted, A = d s_{k+1} / d s, B = d s_{k+1} / d a) at (s, a), for the planner
+    linearise: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple]
 
 
 def process_model(static: dict[str, Any], env) -> ProcessModel:
@@ -92,7 +94,18 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
         beta = local_fit(mem, s, a, hp)
         return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d : d + n_a]
 
-    return ProcessModel(init, insert, input_jacobian, predict)
+    def linearise(mem, s, a, hp):
+        return local_linear_model(s, local_fit(mem, s, a, hp), state_periodic)
+
+    return ProcessModel(init, insert, input_jacobian, predict, linearise)
+
+
+def local_linear_model(s, beta, state_periodic):
+    """Eq. (32)'s local fit [beta^P_s | beta^P_a | predicted s_{k+1} - s_k] as a model of the
+    next state: (s_{k+1} wrapped, A = I + beta^P_s, B = beta^P_a)."""
+    d = s.shape[0]
+    a = jnp.eye(d, dtype=beta.dtype) + beta[:, :d]
+    return wrap_periodic(s + beta[:, -1], state_periodic), a, beta[:, d:-1]
 
 
 def exact_model(env) -> ProcessModel:
@@ -122,7 +135,10 @@ def exact_model(env) -> ProcessModel:
         beta = local_fit(s, a, hp)
         return wrap_periodic(s + beta[:, -1], state_periodic), beta[:, d:-1]
 
-    return ProcessModel(init, insert, input_jacobian, predict)
+    def linearise(mem, s, a, hp):
+        return local_linear_model(s, local_fit(s, a, hp), state_periodic)
+
+    return ProcessModel(init, insert, input_jacobian, predict, linearise)
 
 
 class Critic(NamedTuple):
@@ -394,6 +410,7 @@ CRITICS = {
     "vgbp-llr": llr_critic,
     "mlac": llr_critic,
     "mlac-lstd": lstd_critic,
+    "vgbp-plan": lstd_critic,
 }
 
 

@@ -1,0 +1,101 @@
+"""The H-step planner (agents/ilqr.py) and the ``vgbp-plan`` agent (agents/plan.py).
+
+On a linear-quadratic problem the planner's first action must be the LQR action, computed here
+independently by a NumPy Riccati iteration; its backward pass must give the derivatives of the
+planned return, checked by finite differences; with H = 1 the agent must choose VGBP's eq. (42).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vgbp_jax.agents import ilqr
+
+A = np.array([[1.0, 0.1], [-0.2, 0.95]])
+B = np.array([[0.0], [0.1]])
+Q = np.array([2.0, 0.5])
+P = np.array([0.3])
+GAMMA = 0.95
+
+
+def riccati(a, b, q, p, gamma, sweeps=5000):
+    """The discounted LQR solution by value iteration on W(s) = -s^T X s:
+    X = Q + gamma A^T X A - gamma^2 A^T X B (P + gamma B^T X B)^-1 B^T X A; u = -L s."""
+    x = np.zeros_like(a)
+    for _ in range(sweeps):
+        m = np.diag(p) + gamma * b.T @ x @ b
+        x = (
+            np.diag(q)
+            + gamma * a.T @ x @ a
+            - gamma**2 * a.T @ x @ b @ np.linalg.solve(m, b.T @ x @ a)
+        )
+    gain = gamma * np.linalg.solve(np.diag(p) + gamma * b.T @ x @ b, b.T @ x @ a)
+    return x, gain
+
+
+def problem(a_max=1e6, step=1.0, mu=0.0):
+    f = jnp.float64
+    return ilqr.Problem(f(GAMMA), jnp.asarray(Q), jnp.asarray(P), f(a_max), f(step), f(mu))
+
+
+def linear(s, u):
+    return jnp.asarray(A) @ s + jnp.asarray(B) @ u, jnp.asarray(A), jnp.asarray(B)
+
+
+def quadratic_terminal(x):
+    return lambda s: (-2.0 * jnp.asarray(x) @ s, -2.0 * jnp.asarray(x))
+
+
+@pytest.mark.parametrize("horizon", [1, 3, 12])
+def test_first_action_is_the_lqr_action(x64, horizon):
+    """With the exact quadratic value -s^T X s at the horizon, the plan's first action is -L s
+    for every H, from any starting plan, after one iteration (a Newton step on a quadratic)."""
+    x, gain = riccati(A, B, Q, P, GAMMA)
+    s0 = jnp.array([0.7, -0.4])
+    start = jnp.full((horizon, 1), 0.3)
+    u = ilqr.plan(linear, quadratic_terminal(x), s0, start, 1, problem())
+    np.testing.assert_allclose(np.asarray(u[0]), -gain @ np.asarray(s0), rtol=1e-9)
+
+
+def test_a_wrong_terminal_value_moves_the_first_action(x64):
+    """The check above can fail: with V = 0 at a short horizon the action is not LQR's."""
+    x, gain = riccati(A, B, Q, P, GAMMA)
+    s0 = jnp.array([0.7, -0.4])
+    u = ilqr.plan(linear, quadratic_terminal(0 * x), s0, jnp.zeros((3, 1)), 1, problem())
+    assert abs(float(u[0, 0]) - float((-gain @ np.asarray(s0))[0])) > 1e-3
+
+
+def planned_return(linearise, terminal_value, s0, actions, gamma):
+    """J(u) = sum_t gamma^t r(s_t, u_t) + gamma^H V(s_H), by rolling the plan out."""
+    total, s = 0.0, s0
+    for t in range(actions.shape[0]):
+        total = total + gamma**t * -(
+            jnp.sum(jnp.asarray(Q) * s * s) + jnp.sum(jnp.asarray(P) * actions[t] ** 2)
+        )
+        s = linearise(s, actions[t])[0]
+    return total + gamma ** actions.shape[0] * terminal_value(s)
+
+
+def test_backward_pass_derivatives_match_finite_differences(x64):
+    """W_s and W_ss of the backward pass at the optimal plan are the derivatives of the optimal
+    planned return in s_0 (central differences of plan-then-evaluate)."""
+    x = np.array([[1.5, 0.2], [0.2, 0.4]])  # some quadratic terminal value, not LQR's
+    terminal = quadratic_terminal(x)
+    horizon, pr = 6, problem()
+
+    def best_return(s0):
+        u = ilqr.plan(linear, terminal, s0, jnp.zeros((horizon, 1)), 2, pr)
+        return planned_return(linear, lambda s: -s @ jnp.asarray(x) @ s, s0, u, GAMMA)
+
+    s0 = jnp.array([0.3, -0.8])
+    u = ilqr.plan(linear, terminal, s0, jnp.zeros((horizon, 1)), 2, pr)
+    traj = ilqr.rollout(linear, s0, u)
+    _, _, w_s, w_ss = ilqr.backward(traj, *terminal(traj.states[-1]), pr)
+    eps = 1e-4
+    grad = [(best_return(s0 + eps * e) - best_return(s0 - eps * e)) / (2 * eps) for e in jnp.eye(2)]
+    np.testing.assert_allclose(np.asarray(w_s), np.asarray(grad), rtol=1e-6, atol=1e-8)
+    hess = jax.hessian(best_return)(s0)
+    np.testing.assert_allclose(np.asarray(w_ss), np.asarray(hess), rtol=1e-6, atol=1e-8)

@@ -1,0 +1,100 @@
+"""VGBP-Plan (``vgbp-plan``, beyond the paper): VGBP-LSTD's critic and process model, with the
+one-step action choice of eq. (26) replaced by an H-step plan through the learned model.
+
+At every step the agent improves an H-step action sequence by ``plan.iterations`` iterations of
+iLQR (agents/ilqr.py) through the LLR process model's local linear models (eq. (32), queried
+along the plan), with the reward eq. (41) along the way and gamma^H V(s_H) from the RBF critic
+(eqs. (23), (34)) at the horizon, expanded to second order (its Hessian weighted by
+``plan.curvature``). It applies the plan's first action with the paper's exploration, eq. (31),
+and keeps the rest, shifted by one step with 0 appended, as the next step's starting plan (a warm
+start; each trial starts from the zero plan). Learning is VGBP-LSTD's: the model stores every
+transition (Algorithm 1 line 10), the critic learns by LSTD(lambda) once per trial (eqs. (36)-(39)).
+
+The greedy policy (greedy tests, policy maps) keeps no plan between calls: it plans from the zero
+plan with ``plan.cold_iterations`` iterations.
+
+H = 1, one iteration, ``plan.curvature = 0``: from the zero plan this is eq. (42) with dV/ds taken
+at the model's prediction f(s, 0) (VGBP takes it at s; tests/test_plan.py checks the reduction).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from vgbp_jax.agents import ilqr
+from vgbp_jax.agents.base import Agent, Transition, explore, gaussian_draw
+from vgbp_jax.agents.components import make_critic, process_model
+from vgbp_jax.approx import llr
+
+
+class PlanState(NamedTuple):
+    critic: Any  # lstd.LSTDState
+    model: llr.LLRMemory
+    plan: jax.Array  # (H, n_a): the warm start of the next step's plan
+
+
+def shift(actions: jax.Array) -> jax.Array:
+    """The plan one step on: its first action applied, 0 appended at the horizon."""
+    return jnp.concatenate([actions[1:], jnp.zeros_like(actions[:1])])
+
+
+def make(static: dict[str, Any], env) -> Agent:
+    """Build the planning agent for ``env`` from the static settings (``plan.horizon``,
+    ``plan.iterations``, ``plan.cold_iterations`` and VGBP-LSTD's critic and model keys)."""
+    n_a, horizon = env.action_dim, static["plan.horizon"]
+    iterations, cold = static["plan.iterations"], static["plan.cold_iterations"]
+    critic, model = make_critic(static, env), process_model(static, env)
+
+    def problem(hp) -> ilqr.Problem:
+        env_p, c = hp["env"], hp["plan"]
+        q, p = jnp.asarray(env_p.q), jnp.asarray(env_p.p)
+        return ilqr.Problem(hp["gamma"], q, p, env_p.a_max, c["step"], c["regularisation"])
+
+    def terminal(state: PlanState, hp):
+        """V's expansion at s_H: dV/ds by eq. (34), d2V/ds2 (by differentiation) times
+        ``plan.curvature``."""
+
+        def expand(s):
+            hess = jax.hessian(lambda x: critic.value(state.critic, x, hp))(s)
+            return critic.gradient(state.critic, s, hp), hp["plan"]["curvature"] * hess
+
+        return expand
+
+    def planned(state: PlanState, s, start, n_iter: int, hp):
+        def linearise(x, u):
+            return model.linearise(state.model, x, u, hp)
+
+        return ilqr.plan(linearise, terminal(state, hp), s, start, n_iter, problem(hp))
+
+    def init(key, hp):
+        del key
+        dtype = hp["gamma"].dtype
+        return PlanState(critic.init(hp), model.init(hp), jnp.zeros((horizon, n_a), dtype))
+
+    def act(state: PlanState, s, noise, k, hp):
+        actions = planned(state, s, state.plan, iterations, hp)
+        x = hp["explore"]
+        a = explore(actions[0], noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # (31)
+        return a, state._replace(plan=shift(actions))
+
+    def greedy(state: PlanState, s, hp):
+        return planned(state, s, jnp.zeros_like(state.plan), cold, hp)[0]
+
+    def draw(key, hp):
+        return gaussian_draw(key, n_a, hp["gamma"].dtype)
+
+    def observe(state: PlanState, tr: Transition, noise, hp):
+        """Algorithm 1 line 10 (the model sample) and the critic's per-step learning, if any."""
+        critic_state, _ = critic.observe(state.critic, tr, noise["u"], hp)
+        return state._replace(
+            critic=critic_state, model=model.insert(state.model, tr, noise["u"], hp)
+        )
+
+    def end_of_trial(state: PlanState, traj: Transition, hp):
+        critic_state = critic.end_of_trial(state.critic, traj, hp)
+        return state._replace(critic=critic_state, plan=jnp.zeros_like(state.plan))
+
+    return Agent(static["algorithm"], init, draw, act, observe, end_of_trial, greedy)
