@@ -91,9 +91,16 @@ def make_rollout(env, agent: Agent, steps: int) -> Callable:
         env_p = hp["env"]
         obs, env_state = env.reset(key, env_p, start)
 
+        def policy(memo, obs):
+            """The greedy action; ``memo``: what a ``greedy_step`` agent carries (else None)."""
+            if agent.greedy_step is None:
+                return agent.greedy(agent_state, obs, hp), memo
+            return agent.greedy_step(memo, obs, hp)
+
         def step(carry, _):
-            obs, env_state, alive = carry
-            a = jnp.clip(agent.greedy(agent_state, obs, hp), -env_p.a_max, env_p.a_max)
+            obs, env_state, alive, memo = carry
+            a, memo = policy(memo, obs)
+            a = jnp.clip(a, -env_p.a_max, env_p.a_max)
             obs_next, env_state_next, r, _, info = env.step(key, env_state, a, env_p)
             terminal = info.get("terminal", jnp.zeros((), bool))
             # after a terminal state the trial is over: hold the state, no reward
@@ -102,9 +109,10 @@ def make_rollout(env, agent: Agent, steps: int) -> Callable:
                 lambda new, old: jnp.where(alive, new, old), env_state_next, env_state
             )
             out = (obs_next, jnp.where(alive, a, 0.0), jnp.where(alive, r, 0.0))
-            return (obs_next, env_state, alive & ~terminal), out
+            return (obs_next, env_state, alive & ~terminal, memo), out
 
-        carry = (obs, env_state, jnp.ones((), bool))
+        memo = None if agent.greedy_step is None else agent_state
+        carry = (obs, env_state, jnp.ones((), bool), memo)
         _, (s, a, r) = jax.lax.scan(step, carry, None, length=steps)
         return jnp.concatenate([obs[None], s]), a, r
 
@@ -819,6 +827,7 @@ class _ZeroAction(NamedTuple):
     """A stand-in agent whose greedy action is zero, for ``passive_returns``."""
 
     action_dim: int
+    greedy_step = None  # it carries nothing from step to step
 
     def greedy(self, agent_state, obs, hp):
         del agent_state, hp

@@ -12,6 +12,10 @@ trials and steps, so no agent re-implements them.
 - ``end_of_trial(state, trajectory, hp) -> state``: per-trial learning from the stacked transitions
 - ``greedy(state, obs, hp) -> action``: the learned policy without exploration (for policy maps
   and test trajectories); it leaves the state alone
+- ``greedy_step(state, obs, hp) -> (action, state)``, optional: the same policy for an agent
+  that carries something from one step of a trial to the next (the planner's warm start); a
+  greedy test trial then threads the state through its steps (learning nothing, and dropping it
+  afterwards)
 
 The loop calls ``act`` at the start of a trial and then, every step, ``observe`` followed by
 ``act`` in the new state (Algorithm 1's order), also after the last step, whose action is not
@@ -53,6 +57,7 @@ class Agent(NamedTuple):
     observe: Callable[[Any, Transition, Any, Any], Any]
     end_of_trial: Callable[[Any, Transition, Any], Any]
     greedy: Callable[[Any, jax.Array, Any], jax.Array]  # the policy without exploration
+    greedy_step: Callable | None = None  # the same, carrying a state along a trial
 
 
 def explore(

@@ -154,16 +154,32 @@ def improve(traj: Trajectory, k: jax.Array, gain: jax.Array, pr: Problem) -> jax
     return actions
 
 
-def iteration(linearise: Callable, terminal: Callable, s0, actions, pr: Problem) -> jax.Array:
-    """One iLQR iteration: roll out, expand V at s_H (``terminal(s) -> (dV/ds, d2V/ds2)``),
-    back up, improve."""
-    traj = rollout(linearise, s0, actions)
+def planned_return(traj: Trajectory, v_h: jax.Array, pr: Problem) -> jax.Array:
+    """J(u) of the plan: sum_t gamma^t r(s_t, u_t) (eq. (41)) + gamma^H V(s_H)."""
+    s, u = traj.states[:-1], traj.actions
+    r = -(jnp.sum(pr.q * s * s, axis=-1) + jnp.sum(pr.p * u * u, axis=-1))
+    discount = pr.gamma ** jnp.arange(u.shape[0], dtype=r.dtype)
+    return jnp.sum(discount * r) + pr.gamma ** u.shape[0] * v_h
+
+
+def best_of(linearise: Callable, value: Callable, s0, candidates, pr: Problem) -> Trajectory:
+    """The candidate plan (C, H, n_a) of the highest J, rolled out (C H model queries)."""
+    trajs = jax.vmap(lambda u: rollout(linearise, s0, u))(candidates)
+    scores = jax.vmap(lambda tr: planned_return(tr, value(tr.states[-1]), pr))(trajs)
+    return jax.tree.map(lambda x: x[jnp.argmax(scores)], trajs)
+
+
+def iteration(traj: Trajectory, terminal: Callable, pr: Problem) -> jax.Array:
+    """One iLQR iteration on a rolled-out plan: expand V at s_H (``terminal(s) -> (dV/ds,
+    d2V/ds2)``), back up, improve."""
     k, gain, _, _ = backward(traj, *terminal(traj.states[-1]), pr)
     return improve(traj, k, gain, pr)
 
 
 def plan(linearise: Callable, terminal: Callable, s0, actions, iterations: int, pr: Problem):
     """``iterations`` (static) iLQR iterations from the plan ``actions`` (H, n_a)."""
-    return jax.lax.fori_loop(
-        0, iterations, lambda _, u: iteration(linearise, terminal, s0, u, pr), actions
-    )
+
+    def one(_, u):
+        return iteration(rollout(linearise, s0, u), terminal, pr)
+
+    return jax.lax.fori_loop(0, iterations, one, actions)

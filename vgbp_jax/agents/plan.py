@@ -10,8 +10,9 @@ and keeps the rest, shifted by one step with 0 appended, as the next step's star
 start; each trial starts from the zero plan). Learning is VGBP-LSTD's: the model stores every
 transition (Algorithm 1 line 10), the critic learns by LSTD(lambda) once per trial (eqs. (36)-(39)).
 
-The greedy policy (greedy tests, policy maps) keeps no plan between calls: it plans from the zero
-plan with ``plan.cold_iterations`` iterations.
+The greedy policy plans the same way without exploration, with one fixed draw of the candidate
+perturbations: along a greedy test trial it carries its plan from step to step (``greedy_step``),
+for a policy map it starts every state from the zero plan.
 
 H = 1, one iteration, ``plan.curvature = 0``: from the zero plan this is eq. (42) with dV/ds taken
 at the model's prediction f(s, 0) (VGBP takes it at s; tests/test_plan.py checks the reduction).
@@ -43,9 +44,10 @@ def shift(actions: jax.Array) -> jax.Array:
 
 def make(static: dict[str, Any], env) -> Agent:
     """Build the planning agent for ``env`` from the static settings (``plan.horizon``,
-    ``plan.iterations``, ``plan.cold_iterations`` and VGBP-LSTD's critic and model keys)."""
+    ``plan.iterations``, ``plan.candidates`` and VGBP-LSTD's critic and model keys)."""
     n_a, horizon = env.action_dim, static["plan.horizon"]
-    iterations, cold = static["plan.iterations"], static["plan.cold_iterations"]
+    iterations = static["plan.iterations"]
+    candidates = static["plan.candidates"]
     critic, model = make_critic(static, env), process_model(static, env)
 
     def problem(hp) -> ilqr.Problem:
@@ -63,11 +65,22 @@ def make(static: dict[str, Any], env) -> Agent:
 
         return expand
 
-    def planned(state: PlanState, s, start, n_iter: int, hp):
+    def planned(state: PlanState, s, start, z, n_iter: int, hp):
+        """The best of ``start`` and C perturbed copies of it, start + spread a_max z (z: C x H x
+        n_a standard normal), refined by ``n_iter`` iLQR iterations."""
+
         def linearise(x, u):
             return model.linearise(state.model, x, u, hp)
 
-        return ilqr.plan(linearise, terminal(state, hp), s, start, n_iter, problem(hp))
+        def value(x):
+            return critic.value(state.critic, x, hp)
+
+        pr, a_max = problem(hp), hp["env"].a_max
+        moved = jnp.clip(start + hp["plan"]["spread"] * a_max * z, -a_max, a_max)
+        traj = ilqr.best_of(linearise, value, s, jnp.concatenate([start[None], moved]), pr)
+        expand = terminal(state, hp)
+        actions = ilqr.iteration(traj, expand, pr)
+        return ilqr.plan(linearise, expand, s, actions, n_iter - 1, pr)
 
     def init(key, hp):
         del key
@@ -75,16 +88,28 @@ def make(static: dict[str, Any], env) -> Agent:
         return PlanState(critic.init(hp), model.init(hp), jnp.zeros((horizon, n_a), dtype))
 
     def act(state: PlanState, s, noise, k, hp):
-        actions = planned(state, s, state.plan, iterations, hp)
+        actions = planned(state, s, state.plan, noise["plans"], iterations, hp)
         x = hp["explore"]
         a = explore(actions[0], noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # (31)
         return a, state._replace(plan=shift(actions))
 
-    def greedy(state: PlanState, s, hp):
-        return planned(state, s, jnp.zeros_like(state.plan), cold, hp)[0]
+    def greedy_step(state: PlanState, s, hp):
+        """The plan's first action without exploration; the candidates one fixed draw, so that
+        the greedy policy is a function of (state, s)."""
+        actions = planned(state, s, state.plan, fixed_perturbations(s.dtype), iterations, hp)
+        return actions[0], state._replace(plan=shift(actions))
+
+    def greedy(state: PlanState, s, hp):  # for policy maps: from the zero plan
+        return greedy_step(state._replace(plan=jnp.zeros_like(state.plan)), s, hp)[0]
+
+    def fixed_perturbations(dtype):
+        return jax.random.normal(jax.random.PRNGKey(0), (candidates, horizon, n_a), dtype)
 
     def draw(key, hp):
-        return gaussian_draw(key, n_a, hp["gamma"].dtype)
+        k_step, k_plans = jax.random.split(key)
+        dtype = hp["gamma"].dtype
+        plans = jax.random.normal(k_plans, (candidates, horizon, n_a), dtype)
+        return {**gaussian_draw(k_step, n_a, dtype), "plans": plans}
 
     def observe(state: PlanState, tr: Transition, noise, hp):
         """Algorithm 1 line 10 (the model sample) and the critic's per-step learning, if any."""
@@ -97,4 +122,4 @@ def make(static: dict[str, Any], env) -> Agent:
         critic_state = critic.end_of_trial(state.critic, traj, hp)
         return state._replace(critic=critic_state, plan=jnp.zeros_like(state.plan))
 
-    return Agent(static["algorithm"], init, draw, act, observe, end_of_trial, greedy)
+    return Agent(static["algorithm"], init, draw, act, observe, end_of_trial, greedy, greedy_step)
