@@ -12,7 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vgbp_jax.agents import ilqr
+from vgbp_jax import agents, config, envs, experiment
+from vgbp_jax.agents import components, ilqr, vgbp
+from vgbp_jax.approx import llr
 
 A = np.array([[1.0, 0.1], [-0.2, 0.95]])
 B = np.array([[0.0], [0.1]])
@@ -99,3 +101,75 @@ def test_backward_pass_derivatives_match_finite_differences(x64):
     np.testing.assert_allclose(np.asarray(w_s), np.asarray(grad), rtol=1e-6, atol=1e-8)
     hess = jax.hessian(best_return)(s0)
     np.testing.assert_allclose(np.asarray(w_ss), np.asarray(hess), rtol=1e-6, atol=1e-8)
+
+
+# --- the vgbp-plan agent ---------------------------------------------------------------------
+
+
+def agent_setup(dtype=None, **overrides):
+    base = {"critic.rbf.counts": [6, 6], "model.memory": 200, "model.neighbours": 10}
+    base.update(overrides)
+    cfg = config.load("pendulum-vgbp-plan", base)
+    env, _ = envs.make("pendulum")
+    agent = agents.make(config.static_settings(cfg), env)
+    hp = config.traced_part(cfg, dtype)
+    hp["env"] = config.env_params(cfg, dtype)
+    return agent, hp, config.static_settings(cfg)
+
+
+def learned_state(agent, hp, seed=6):
+    """An agent state with a model memory of a noisy nonlinear system and a random critic."""
+    state = agent.init(jax.random.PRNGKey(0), hp)
+    rng = np.random.default_rng(seed)
+    n = 200
+    x = np.stack([rng.uniform(-3, 3, n), rng.uniform(-8, 8, n), rng.uniform(-3, 3, n)], axis=1)
+    y = np.stack([0.03 * x[:, 1], 0.4 * np.sin(x[:, 0]) - 0.05 * x[:, 1] + 0.3 * x[:, 2]], axis=1)
+    y = y + 0.01 * rng.normal(size=y.shape)
+    model = llr.LLRMemory(jnp.asarray(x.T), jnp.asarray(y.T), jnp.ones(n, bool), jnp.int32(n))
+    critic = state.critic._replace(theta=jnp.asarray(rng.normal(size=36) * 300))
+    return state._replace(model=model, critic=critic)
+
+
+def test_horizon_one_is_vgbps_eq_42(x64):
+    """H = 1, one iteration, no candidates, no curvature: the action is eq. (42) with beta^P_a
+    of the model's local fit at (s, 0) and dV/ds at its prediction f(s, 0)."""
+    agent, hp, static = agent_setup(
+        jnp.float64,
+        **{"plan.horizon": 1, "plan.iterations": 1, "plan.candidates": 0, "plan.curvature": 0.0},
+    )
+    state = learned_state(agent, hp)
+    model = components.process_model(static, env_pendulum())
+    critic = components.make_critic(static, env_pendulum())
+    moved = 0
+    for s in ([0.3, 1.0], [-0.8, -4.0], [2.5, 6.0], [-3.0, 0.5]):
+        s = jnp.asarray(s)
+        s1, beta_a = model.predict(state.model, s, jnp.zeros(1), hp)
+        dv = critic.gradient(state.critic, s1, hp)
+        want = vgbp.greedy_action(dv, beta_a, hp["gamma"], hp["env"].p, hp["env"].a_max)
+        got = agent.greedy(state, s, hp)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-12)
+        moved += abs(float(want[0])) > 1e-3
+    assert moved >= 3  # the comparison is not between zeros
+
+
+def env_pendulum():
+    return envs.make("pendulum")[0]
+
+
+def test_greedy_test_trial_carries_the_plan(x64):
+    """A greedy test trial threads the planner's state (its warm start) from step to step: its
+    actions are those of greedy_step chained, not of the stateless greedy, which restarts from
+    the zero plan at every state."""
+    agent, hp, _ = agent_setup(jnp.float64, **{"plan.horizon": 4, "plan.candidates": 2})
+    state = learned_state(agent, hp)
+    env = env_pendulum()
+    _, actions, _ = experiment.make_rollout(env, agent, 6)(state, hp, 0)
+    memo, chained, alone = state, [], []
+    obs = env.reset(jax.random.PRNGKey(0), hp["env"], 0)[0]
+    for _ in range(6):
+        a, memo = agent.greedy_step(memo, obs, hp)
+        chained.append(np.clip(np.asarray(a), -3, 3))
+        alone.append(np.asarray(agent.greedy(state, obs, hp)))
+        obs = env.dynamics(obs, a, hp["env"])
+    np.testing.assert_allclose(np.asarray(actions), np.stack(chained), rtol=1e-9, atol=1e-12)
+    assert np.abs(np.stack(alone) - np.stack(chained)).max() > 1e-2
