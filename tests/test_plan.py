@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import xarray as xr
+from clihelp import run_main
 
 from vgbp_jax import agents, config, envs, experiment
 from vgbp_jax.agents import components, ilqr, vgbp
@@ -173,3 +175,37 @@ def test_greedy_test_trial_carries_the_plan(x64):
         obs = env.dynamics(obs, a, hp["env"])
     np.testing.assert_allclose(np.asarray(actions), np.stack(chained), rtol=1e-9, atol=1e-12)
     assert np.abs(np.stack(alone) - np.stack(chained)).max() > 1e-2
+
+
+# --- settings and the command line -----------------------------------------------------------
+
+
+def test_plan_settings_are_checked():
+    """The planner's keys belong to vgbp-plan only, H and the iterations are at least 1, and the
+    model's query action (eq. (42)'s a_q) is not one of its keys (the plan says where to query)."""
+    with pytest.raises(config.ConfigError, match=r"plan\.horizon"):
+        config.load("pendulum-vgbp-plan", {"plan.horizon": 0})
+    with pytest.raises(config.ConfigError, match=r"plan\.iterations"):
+        config.load("pendulum-vgbp-plan", {"plan.iterations": 0})
+    with pytest.raises(config.ConfigError, match="not a setting of algorithm vgbp-lstd"):
+        config.load("pendulum-vgbp-lstd", {"plan.horizon": 5})
+    with pytest.raises(config.ConfigError, match=r"model\.query_action"):
+        config.load("pendulum-vgbp-plan", {"model.query_action": "previous"})
+    cfg = config.load("manipulator-vgbp-plan")
+    assert cfg["algorithm"] == "vgbp-plan" and cfg["critic.terminal_init"]
+
+
+@pytest.mark.slow
+def test_a_short_run_learns_and_tests_greedily(tmp_path):
+    """``vgbp run pendulum-vgbp-plan`` end to end, small: finite returns of the learning and of
+    the greedy test trials, none better than the optimum's -749."""
+    out = tmp_path / "run"
+    argv = ["run", "pendulum-vgbp-plan", "--seeds", "2", "--trials", "3", "--out", str(out)]
+    argv += ["--no-progress", "--set", "greedy_test=true", "--set", "plan.horizon=4"]
+    rc, _, err = run_main([*argv, "--set", "plan.candidates=2", "--set", "model.memory=300"])
+    assert rc == 0, err
+    with xr.open_dataset(out / "results.nc") as ds:
+        returns, greedy = ds["returns"].values, ds["greedy_test_returns"].values
+    assert returns.shape == greedy.shape == (2, 3)
+    assert np.isfinite(returns).all() and np.isfinite(greedy).all()
+    assert returns.max() < -749 and greedy.max() < -749
