@@ -434,13 +434,22 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
         if key not in sch:
             if any(key in schema(env_name, other) for other in ALGORITHMS):
                 raise ConfigError(f"{key}: not a setting of algorithm {algorithm}")
-            hint = difflib.get_close_matches(key, list(sch), n=1)
-            raise ConfigError(
-                f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "")
-            )
-    cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
+            raise _unknown_key(key, sch)
+    cfg = _filled(flat, sch)
     _check_consistency(cfg)
     return cfg
+
+
+def _unknown_key(key: str, sch: dict[str, Setting], of: str = "") -> ConfigError:
+    """The error for a key that ``sch`` lacks, with the nearest one it has."""
+    hint = difflib.get_close_matches(key, list(sch), n=1)
+    near = f"; did you mean {hint[0]!r}?" if hint else ""
+    return ConfigError(f"unknown key {key!r}{of}{near}")
+
+
+def _filled(flat: dict[str, Any], sch: dict[str, Setting]) -> dict[str, Any]:
+    """Every key of ``sch``: its value in ``flat`` checked, or its default."""
+    return {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
 
 
 def _check_extra(env_name: str) -> None:
@@ -463,12 +472,8 @@ def _validate_baseline(flat: dict[str, Any]) -> dict[str, Any]:
     sch = deeprl.schema(flat["algorithm"], env_name)
     for key in flat:
         if key not in sch:
-            hint = difflib.get_close_matches(key, list(sch), n=1)
-            raise ConfigError(
-                f"unknown key {key!r} for {flat['algorithm']}"
-                + (f"; did you mean {hint[0]!r}?" if hint else "")
-            )
-    cfg = {k: s.check(k, flat[k]) if k in flat else s.default for k, s in sch.items()}
+            raise _unknown_key(key, sch, f" for {flat['algorithm']}")
+    cfg = _filled(flat, sch)
     deeprl.check(cfg)
     return cfg
 

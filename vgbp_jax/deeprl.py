@@ -145,7 +145,7 @@ def make_env(name: str) -> tuple[environment.Environment, Any]:
     return gx.make(name)
 
 
-def trial_seconds(name: str, params) -> float:
+def trial_seconds(params) -> float:
     """Seconds of interaction in one episode."""
     dt = params.physics.dt if hasattr(params, "physics") else params.dt
     return float(params.max_steps_in_episode * dt)
@@ -384,7 +384,7 @@ def train(cfgs: list[dict[str, Any]], on_trial: Callable | None = None) -> dict[
         "greedy": np.asarray(greedy, np.float64).reshape(*shape, -1),
         "final_greedy": np.asarray(final, np.float64).reshape(*shape, -1),
         "passive": float(passive),
-        "trial_seconds": trial_seconds(first["env.name"], params) * first["rejax.num_envs"],
+        "trial_seconds": trial_seconds(params) * first["rejax.num_envs"],
         "steps": params.max_steps_in_episode * first["rejax.num_envs"],
         "compile_seconds": t1 - t0,
         "run_seconds": t2 - t1,
