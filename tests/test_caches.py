@@ -6,7 +6,7 @@ exit 0 with other numbers. JAX's own persistent cache is not used, even where th
 names a folder for it, so it has no file to damage.
 
 Slow (each case is a fresh process, and the fixture compiles twice): the default run checks the
-same refusals in-process (tests/test_executables.py, tests/test_native.py)."""
+same refusals in-process (tests/test_executables.py, tests/native/test_native.py)."""
 
 from __future__ import annotations
 

@@ -208,7 +208,7 @@ class GymnaxPendulum(FromGymnax):
 
     def reward(self, s: jax.Array, a: jax.Array, params: GymnaxPendulumParams) -> jax.Array:
         """gymnax's reward as a function of the engine's state (equal to it up to the rounding of
-        the wrapped angle: tests/test_from_gymnax.py)."""
+        the wrapped angle: tests/envs/test_from_gymnax.py)."""
         a = jnp.clip(a, -params.a_max, params.a_max)
         return quadratic_reward(s, a, params.q, params.p)
 

@@ -154,7 +154,7 @@ def test_shipped_experiments_are_single_experiments_only(tmp_path):
     broken = tmp_path / "broken.toml"
     broken.write_text("algorithm = \n")
     assert not bench.is_single_experiment(broken)
-    assert bench.is_single_experiment(Path(__file__).parents[1] / "sweeps" / f"{NAME}.toml")
+    assert bench.is_single_experiment(Path(__file__).parents[2] / "sweeps" / f"{NAME}.toml")
 
 
 def test_quick_plan_is_smaller_than_the_full_one():

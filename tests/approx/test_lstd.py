@@ -208,7 +208,7 @@ def _sparse_update_script():
     import importlib.util
     import pathlib
 
-    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "sparse_update.py"
+    path = pathlib.Path(__file__).parents[2] / "benchmarks" / "sparse_update.py"
     spec = importlib.util.spec_from_file_location("sparse_update", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
