@@ -5,7 +5,7 @@
 Builds the experiment's program for ``--seeds`` runs on one device (10: one micro-batch, what each
 core runs in ``vgbp run``), runs it once to warm up, then once under the JAX profiler, and prints
 milliseconds per trial by where the op sits (the step loop or the per-trial code) and what it is
-(``vgbp_jax.opprofile``). Keep the trials few: the profiler drops events beyond about a million
+(``benchmarks/opprofile.py``). Keep the trials few: the profiler drops events beyond about a million
 (30 trials of the baseline lost 40% of its step ops). ``--baseline`` profiles
 ``benchmarks/straightforward.py`` the same way. The README's performance section shows both.
 """
@@ -19,8 +19,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import opprofile  # benchmarks/opprofile.py, beside this script
 
-from vgbp_jax import config, experiment, opprofile
+from vgbp_jax import config, experiment
 
 BASELINE_STEPS = 100  # the straightforward baseline's steps per trial (the pendulum's)
 

@@ -17,7 +17,7 @@ import argparse
 import concurrent.futures
 import contextlib
 import functools
-import importlib
+import importlib.util
 import io
 import os
 import signal
@@ -139,12 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     from vgbp_jax import distributed
 
     distributed.add_arguments(sweep)
-    from vgbp_jax import bench
-
-    bench.add_arguments(
-        sub.add_parser(
-            "bench", help="time every experiment, the NumPy reference, batch scaling and the cache"
-        )
+    sub.add_parser(  # parsed by benchmarks/bench.py itself: see cmd_bench
+        "bench",
+        add_help=False,
+        help="time every experiment, the NumPy reference, batch scaling and the cache "
+        "(a source checkout's benchmarks/bench.py)",
     )
     plot = sub.add_parser(
         "plot", help="compare runs (Fig. 2(h)); policy map and trajectory of each run"
@@ -429,11 +428,21 @@ def _check_sweep(spec) -> None:
         experiment.resolve_devices({**points[0].cfg, "seeds": len(points) * spec.seeds})
 
 
-def cmd_bench(args) -> int:
-    from vgbp_jax import bench
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
 
-    args.devices = args.devices or 0
-    return bench.main(args)
+
+def cmd_bench(arguments: list[str]) -> int:
+    """``vgbp bench ARGS``: ``python benchmarks/bench.py ARGS``. Benchmarking is a tool of the
+    source checkout, not part of the installed package, so the command runs the checkout's script
+    (which parses its own options) and says so when there is none."""
+    if not BENCH.is_file():
+        return _usage_error(
+            UsageError(f"bench: no {BENCH}; vgbp bench runs the benchmarks of a source checkout")
+        )
+    spec = importlib.util.spec_from_file_location("vgbp_benchmarks_bench", BENCH)
+    bench = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # as an import does
+    spec.loader.exec_module(bench)
+    return bench.standalone(arguments)
 
 
 def _progress_bar(total: int, desc: str, delay: float = 0.0):
@@ -879,6 +888,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     _use_agg()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:
+        return cmd_bench(argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except UsageError as exc:
@@ -889,7 +901,7 @@ def _main(argv: list[str] | None) -> int:
     host_devices(getattr(args, "devices", None) or distributed.default_devices(args))
     from vgbp_jax import config, files  # config imports JAX: after the device flag is set
 
-    commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot, "bench": cmd_bench}
+    commands = {"run": cmd_run, "sweep": cmd_sweep, "plot": cmd_plot}
     try:
         return commands[args.command](args)
     except (UsageError, config.ConfigError, files.FolderBusy) as exc:

@@ -205,14 +205,9 @@ def test_woodbury_float32_close_to_solve_after_20_trials(rng):
 
 def _sparse_update_script():
     """benchmarks/sparse_update.py, the sparse-feature variant measured and not kept (README)."""
-    import importlib.util
-    import pathlib
+    from toolhelp import benchmark_module
 
-    path = pathlib.Path(__file__).parents[2] / "benchmarks" / "sparse_update.py"
-    spec = importlib.util.spec_from_file_location("sparse_update", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_module("sparse_update")
 
 
 def test_the_sparse_feature_update_of_the_benchmark_equals_the_shipped_one():

@@ -11,8 +11,12 @@ import json
 from pathlib import Path
 
 import pytest
+from clihelp import run_main
+from toolhelp import benchmark_module
 
-from vgbp_jax import bench
+from vgbp_jax import cli
+
+bench = benchmark_module("bench")
 
 NAME = "pendulum-vgbp-lstd"
 TINY_PLAN = bench.Plan(
@@ -134,6 +138,16 @@ def test_bad_input_is_status_2_one_line_and_measures_nothing(argv):
 def test_bad_json_path_names_the_directory():
     rc, _, stderr = run_bench(["--json", "/no/such/dir/b.json"], plan=None)
     assert rc == 2 and "/no/such/dir" in stderr
+
+
+def test_vgbp_bench_runs_the_checkouts_script_and_says_when_there_is_none(monkeypatch, tmp_path):
+    rc, stdout, stderr = run_main(["bench", "--devices", "-1"])  # parsed by benchmarks/bench.py
+    assert rc == 2 and "--devices" in stderr and stdout == ""
+    assert_one_error_line(stderr)
+    monkeypatch.setattr(cli, "BENCH", tmp_path / "benchmarks" / "bench.py")
+    rc, stdout, stderr = run_main(["bench", "--quick"])
+    assert rc == 2 and "source checkout" in stderr and stdout == ""
+    assert_one_error_line(stderr)
 
 
 def test_standalone_bad_option_is_status_2(capsys):

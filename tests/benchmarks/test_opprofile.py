@@ -6,8 +6,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from toolhelp import benchmark_module
 
-from vgbp_jax import opprofile
+opprofile = benchmark_module("opprofile")
 
 TRIALS, STEPS = 3, 7
 

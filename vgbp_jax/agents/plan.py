@@ -15,7 +15,8 @@ perturbations: along a greedy test trial it carries its plan from step to step (
 for a policy map it starts every state from the zero plan.
 
 H = 1, one iteration, ``plan.curvature = 0``: from the zero plan this is eq. (42) with dV/ds taken
-at the model's prediction f(s, 0) (VGBP takes it at s; tests/agents/test_plan.py checks the reduction).
+at the model's prediction f(s, 0) (VGBP takes it at s; tests/agents/test_plan.py checks the
+reduction).
 """
 
 from __future__ import annotations

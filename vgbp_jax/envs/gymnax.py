@@ -6,8 +6,8 @@ SAC, TD3 and PPO, or any other code written against gymnax)::
 
 Each system is a subclass of ``gymnax.environments.environment.Environment`` around the engine's own
 ``step`` (vgbp_jax.envs.pendulum, vgbp_jax.envs.manipulator): the state, the reward and ``done`` of
-every transition are the engine's, bit for bit (tests/envs/test_gymnax.py checks it); only what a network
-sees and emits is rescaled.
+every transition are the engine's, bit for bit (tests/envs/test_gymnax.py checks it); only what a
+network sees and emits is rescaled.
 
 - Observation. Pendulum: ``[cos theta, sin theta, theta_dot / 10 rad/s]``, continuous across the
   wrap of theta and of order one along a swing-up (the optimum peaks near 11.4 rad/s; the speed is

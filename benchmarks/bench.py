@@ -129,7 +129,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def standalone(argv: list[str] | None = None) -> int:
-    """``python -m vgbp_jax.bench ...``, the same as ``vgbp bench ...``."""
+    """``python benchmarks/bench.py ...``, which ``vgbp bench ...`` runs."""
     parser = _Parser(prog=f"{cli.PROG} bench", description=__doc__.splitlines()[0])
     add_arguments(parser)
     try:
@@ -138,6 +138,7 @@ def standalone(argv: list[str] | None = None) -> int:
         print(f"{cli.PROG}: error: {exc}", file=sys.stderr)
         return 2
     cli.host_devices(args.devices)
+    args.devices = args.devices or 0
     return main(args)
 
 
