@@ -40,7 +40,6 @@ import importlib.metadata
 import json
 import os
 import pickle
-import platform
 import re
 import shutil
 import sys
@@ -133,19 +132,6 @@ def _jax_settings() -> list:
     return [(k, str(values[k])) for k in sorted(values) if not _HOUSEKEEPING.search(k)]
 
 
-@functools.cache
-def machine() -> list:
-    """The processor the code is compiled for: a store shared between machines (a network home
-    folder) must not hand one machine's vector instructions to another."""
-    flags = ""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                flags = hashlib.sha256(line.encode()).hexdigest()[:16]
-                break
-    return [platform.machine(), platform.processor(), flags]
-
-
 def _key(recipe: str, part: Any, device) -> str:
     """The store's name for the program ``recipe`` of inputs like ``part`` on ``device``."""
     described = {
@@ -156,7 +142,7 @@ def _key(recipe: str, part: Any, device) -> str:
         "platform": [device.platform, device.device_kind, device.client.platform_version],
         "device": device.id,  # an executable runs on the device it was compiled for
         "devices": len(jax.devices()),
-        "machine": machine(),
+        "machine": provenance.machine(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         # Which k-NN selection the program calls; computing it registers the compiled one, which
         # a loaded executable needs before it runs.

@@ -8,6 +8,7 @@ made by other code or in another precision, and a resumed sweep reuses only chun
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.metadata
@@ -32,6 +33,19 @@ def source_hash() -> str:
         digest.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0")
         digest.update(path.read_bytes() + b"\0")
     return digest.hexdigest()
+
+
+@functools.cache
+def machine() -> list:
+    """The processor code is compiled for: a store of compiled programs or kernels shared between
+    machines (a network home folder) must not hand one machine's vector instructions to another."""
+    flags = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = hashlib.sha256(line.encode()).hexdigest()[:16]
+                break
+    return [platform.machine(), platform.processor(), flags]
 
 
 def _version(name: str) -> str | None:

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vgbp_jax import files
+from vgbp_jax import files, provenance
 
 SOURCE = Path(__file__).with_name("smallest_k.cc")
 _TARGETS = {
@@ -86,13 +86,11 @@ def _library_name(compiler: list[str]) -> str:
     the flags and the processor."""
     import jaxlib
 
-    from vgbp_jax.executables import machine
-
     binary = Path(compiler[0]).resolve()
     stat = binary.stat()
     parts = [jaxlib.__version__, *compiler, binary, stat.st_size, stat.st_mtime_ns, *_FLAGS]
     h = hashlib.sha256(SOURCE.read_bytes())
-    for part in [*parts, *machine()]:
+    for part in [*parts, *provenance.machine()]:
         h.update(str(part).encode())
     return f"libvgbp_smallest_k-{h.hexdigest()[:16]}.so"
 
