@@ -379,7 +379,10 @@ def evaluate(
 
     bounds = getattr(env, "map_bounds", None)
     grid = None
-    if bounds is not None:
+    # A map only of a greedy policy that is a function of the state alone: the planner's carries
+    # its warm start along a trial (``greedy_step``); started cold at every grid point it is not
+    # the policy the agent follows, and it cost a third of the planner's run.
+    if bounds is not None and agent.greedy_step is None:
         grid = tuple(np.linspace(lo, hi, POLICY_GRID) for lo, hi in bounds)
 
     def policy_map(agent_state, hp):
