@@ -283,6 +283,9 @@ def _plan_settings() -> dict[str, Setting]:
         "plan.candidates": Setting(
             "int", 7, static=True, lo=0, hi=100_000, doc="perturbed plans tried besides the last"
         ),
+        "plan.search_every": Setting(
+            "int", 1, static=True, lo=1, hi=100_000, doc="steps between candidate searches"
+        ),
         "plan.spread": Setting("float", 0.33, **NONNEGATIVE, doc="their std, in units of a_max"),
         "plan.step": Setting("float", 1.0, lo=0.0, hi=1.0, lo_open=True, doc="iLQR step size"),
         "plan.regularisation": Setting("float", 0.0, **NONNEGATIVE, doc="mu added to -Q_uu"),

@@ -48,7 +48,7 @@ def make(static: dict[str, Any], env) -> Agent:
     ``plan.iterations``, ``plan.candidates`` and VGBP-LSTD's critic and model keys)."""
     n_a, horizon = env.action_dim, static["plan.horizon"]
     iterations = static["plan.iterations"]
-    candidates = static["plan.candidates"]
+    candidates, search_every = static["plan.candidates"], static["plan.search_every"]
     critic, model = make_critic(static, env), process_model(static, env)
 
     def problem(hp) -> ilqr.Problem:
@@ -66,9 +66,10 @@ def make(static: dict[str, Any], env) -> Agent:
 
         return expand
 
-    def planned(state: PlanState, s, start, z, n_iter: int, hp):
+    def planned(state: PlanState, s, start, z, n_iter: int, hp, search: bool = True):
         """The best of ``start`` and C perturbed copies of it, start + spread a_max z (z: C x H x
-        n_a standard normal), refined by ``n_iter`` iLQR iterations."""
+        n_a standard normal), refined by ``n_iter`` iLQR iterations; without ``search``, ``start``
+        alone refined."""
 
         def linearise(x, u):
             return model.linearise(state.model, x, u, hp)
@@ -77,8 +78,11 @@ def make(static: dict[str, Any], env) -> Agent:
             return critic.value(state.critic, x, hp)
 
         pr, a_max = problem(hp), hp["env"].a_max
-        moved = jnp.clip(start + hp["plan"]["spread"] * a_max * z, -a_max, a_max)
-        traj = ilqr.best_of(linearise, value, s, jnp.concatenate([start[None], moved]), pr)
+        if search:
+            moved = jnp.clip(start + hp["plan"]["spread"] * a_max * z, -a_max, a_max)
+            traj = ilqr.best_of(linearise, value, s, jnp.concatenate([start[None], moved]), pr)
+        else:
+            traj = ilqr.rollout(linearise, s, start)
         expand = terminal(state, hp)
         actions = ilqr.iteration(traj, expand, pr)
         return ilqr.plan(linearise, expand, s, actions, n_iter - 1, pr)
@@ -89,7 +93,13 @@ def make(static: dict[str, Any], env) -> Agent:
         return PlanState(critic.init(hp), model.init(hp), jnp.zeros((horizon, n_a), dtype))
 
     def act(state: PlanState, s, noise, k, hp):
-        actions = planned(state, s, state.plan, noise["plans"], iterations, hp)
+        def plan_now(search: bool):
+            return lambda: planned(state, s, state.plan, noise["plans"], iterations, hp, search)
+
+        if search_every == 1:
+            actions = plan_now(True)()
+        else:  # the candidates every search_every-th step (k is the same for every run: a branch)
+            actions = jax.lax.cond(k % search_every == 0, plan_now(True), plan_now(False))
         x = hp["explore"]
         a = explore(actions[0], noise["z"], k, x["sigma"], x["every"], hp["env"].a_max)  # (31)
         return a, state._replace(plan=shift(actions))
