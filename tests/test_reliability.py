@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
+from llrhelp import empty, spec_of
 
 from vgbp_jax import cli, config, envs, experiment
 from vgbp_jax.approx import llr, lstd, rbf
@@ -208,7 +209,7 @@ Q = np.array([3.1, -0.5, 0.0], np.float32)  # near the wrap at +-pi
 SLOPES = np.array([[0.1, 0.03, 0.02], [-0.5, 0.9, 0.7]], np.float32)
 INTERCEPT = np.array([0.05, -0.2], np.float32)
 
-llr_query = jax.jit(llr.query, static_argnums=(3, 5))
+llr_query = jax.jit(llr.query, static_argnums=0)  # the spec is static
 
 
 def offsets(x: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -236,7 +237,8 @@ def memory(x: np.ndarray, y: np.ndarray, slots: int = 50) -> llr.LLRMemory:
 
 
 def query(mem, q=Q, ridge=1e-6) -> np.ndarray:
-    beta = llr_query(mem, jnp.asarray(q), jnp.asarray(SCALING), K, jnp.float32(ridge), PERIODIC)
+    spec = spec_of(mem, K, PERIODIC)
+    beta = llr_query(spec, mem, jnp.asarray(q), jnp.asarray(SCALING), jnp.float32(ridge))
     beta = np.asarray(beta)
     assert beta.shape == (2, 4)
     assert np.all(np.isfinite(beta)), beta
@@ -254,7 +256,7 @@ def test_llr_with_fewer_valid_samples_than_k(rng):
     K = 10: the six empty slots picked get weight 0 and the fit recovers the affine function."""
     x = near_q(rng, 4)
     mem = memory(x, affine(x))
-    _, weight = llr.nearest(mem, jnp.asarray(Q), jnp.asarray(SCALING), K, PERIODIC)
+    _, weight = llr.nearest(spec_of(mem, K, PERIODIC), mem, jnp.asarray(Q), jnp.asarray(SCALING))
     assert float(jnp.sum(weight)) == 4.0
     beta = query(mem)
     np.testing.assert_allclose(beta[:, :3], SLOPES, atol=2e-3)
@@ -295,8 +297,8 @@ def test_llr_with_the_same_action_in_every_neighbour(rng):
 
 
 def test_llr_with_an_empty_memory():
-    mem = llr.init(50, 3, 2)
-    idx, weight = llr.nearest(mem, jnp.asarray(Q), jnp.asarray(SCALING), K, PERIODIC)
+    mem = empty(50, 3, 2)
+    idx, weight = llr.nearest(spec_of(mem, K, PERIODIC), mem, jnp.asarray(Q), jnp.asarray(SCALING))
     np.testing.assert_array_equal(np.asarray(weight), 0.0)
     assert idx.shape == (K,)
     np.testing.assert_array_equal(query(mem), 0.0)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from llrhelp import empty, spec_of
 
 from vgbp_jax.approx import llr
 
@@ -143,7 +144,7 @@ def test_nearest_are_the_k_nearest_under_scaled_wrapped_distance(rng, q):
     d = scaled_dist_np(x, q, W, PERIODIC)
     order = np.argsort(d)
     assert d[order[k]] - d[order[k - 1]] > 1e-4  # no near-tie at the K-th neighbour
-    idx, weight = llr.nearest(mem, as32(q), as32(W), k, PERIODIC)
+    idx, weight = llr.nearest(spec_of(mem, k, PERIODIC), mem, as32(q), as32(W))
     assert sorted(np.asarray(idx).tolist()) == sorted(order[:k].tolist())
     np.testing.assert_array_equal(np.asarray(weight), np.ones(k))
     # the wrap matters for queries near +-pi: the unwrapped metric would pick other samples
@@ -159,9 +160,9 @@ def test_query_equals_lstsq_on_the_k_nearest(rng, q):
     mem = make_memory(x, y)
     order = np.argsort(scaled_dist_np(x, q, W, PERIODIC))[:k]
     want = lstsq_beta(offsets_np(x[order], q, PERIODIC), y[order])
-    beta = np.asarray(
-        jax.jit(llr.query, static_argnums=(3, 5))(mem, as32(q), as32(W), k, as32(RIDGE), PERIODIC)
-    )
+    spec = spec_of(mem, k, PERIODIC)  # static: it fixes the program
+    query = jax.jit(llr.query, static_argnums=0)
+    beta = np.asarray(query(spec, mem, as32(q), as32(W), as32(RIDGE)))
     assert beta.shape == (2, 4)
     scale = np.abs(want).max()
     np.testing.assert_allclose(beta, want, rtol=1e-3, atol=1e-4 * scale)
@@ -174,7 +175,9 @@ def test_query_x64_tight(rng, x64):
     for q in QUERIES:
         order = np.argsort(scaled_dist_np(x, q, W, PERIODIC))[:k]
         want = lstsq_beta(offsets_np(x[order], q, PERIODIC), y[order])
-        beta = np.asarray(llr.query(mem, jnp.asarray(q), jnp.asarray(W), k, 1e-12, PERIODIC))
+        beta = np.asarray(
+            llr.query(spec_of(mem, k, PERIODIC), mem, jnp.asarray(q), jnp.asarray(W), 1e-12)
+        )
         np.testing.assert_allclose(beta, want, rtol=1e-7, atol=1e-9)
 
 
@@ -183,8 +186,12 @@ def test_scaling_changes_the_neighbours(rng):
     mem = make_memory(x, y)
     q = [0.5, 1.0, 0.0]
     w2 = np.array([1.0, 1.0, 1.0])
-    idx_w = set(np.asarray(llr.nearest(mem, as32(q), as32(W), 10, PERIODIC)[0]).tolist())
-    idx_1 = set(np.asarray(llr.nearest(mem, as32(q), as32(w2), 10, PERIODIC)[0]).tolist())
+    idx_w = set(
+        np.asarray(llr.nearest(spec_of(mem, 10, PERIODIC), mem, as32(q), as32(W))[0]).tolist()
+    )
+    idx_1 = set(
+        np.asarray(llr.nearest(spec_of(mem, 10, PERIODIC), mem, as32(q), as32(w2))[0]).tolist()
+    )
     assert idx_1 == set(np.argsort(scaled_dist_np(x, q, w2, PERIODIC))[:10].tolist())
     assert idx_w != idx_1
 
@@ -204,7 +211,7 @@ def test_exact_recovery_of_an_affine_function(rng):
     x, y, bmat, c = affine_samples(rng, 300, -PI, PI, 0.0)
     mem = make_memory(x, y)
     for q in ([0.1, 0.5, 0.0], [-1.0, 4.0, 2.0], [1.5, -8.0, -1.0]):
-        beta = np.asarray(llr.query(mem, as32(q), as32(W), 30, as32(RIDGE), PERIODIC))
+        beta = np.asarray(llr.query(spec_of(mem, 30, PERIODIC), mem, as32(q), as32(W), as32(RIDGE)))
         np.testing.assert_allclose(beta[:, :3], bmat, atol=2e-3)
         np.testing.assert_allclose(beta[:, 3], bmat @ np.asarray(q) + c, atol=2e-3)
 
@@ -220,7 +227,7 @@ def test_exact_recovery_across_the_wrap(rng, q):
     k = 30
     order = np.argsort(scaled_dist_np(x, q, W, PERIODIC))[:k]
     assert (x[order, 0] > 0).any() and (x[order, 0] < 0).any()  # neighbours on both sides
-    beta = np.asarray(llr.query(mem, as32(q), as32(W), k, as32(RIDGE), PERIODIC))
+    beta = np.asarray(llr.query(spec_of(mem, k, PERIODIC), mem, as32(q), as32(W), as32(RIDGE)))
     u = np.array(q, np.float64)
     u[0] = wrap_np(u[0] - PI)
     np.testing.assert_allclose(beta[:, :3], bmat, atol=2e-3)
@@ -240,12 +247,12 @@ def test_partially_filled_memory(rng, n_valid):
     x_bad[~valid] = q + 1e-3
     y_bad[~valid] = 1e3
     mem = make_memory(x_bad, y_bad, valid)
-    idx, weight = llr.nearest(mem, as32(q), as32(W), k, PERIODIC)
+    idx, weight = llr.nearest(spec_of(mem, k, PERIODIC), mem, as32(q), as32(W))
     idx, weight = np.asarray(idx), np.asarray(weight)
     assert weight.sum() == n_valid
     assert set(idx[weight > 0].tolist()) == set(slots.tolist())
     assert np.all(~valid[idx[weight == 0]])
-    beta = np.asarray(llr.query(mem, as32(q), as32(W), k, as32(RIDGE), PERIODIC))
+    beta = np.asarray(llr.query(spec_of(mem, k, PERIODIC), mem, as32(q), as32(W), as32(RIDGE)))
     assert beta.shape == (2, 4)
     assert np.all(np.isfinite(beta))
     if n_valid == 0:
@@ -258,11 +265,13 @@ def test_partially_filled_memory(rng, n_valid):
 
 
 def test_empty_memory_from_init_is_finite():
-    mem = llr.init(100, 3, 2)
+    mem = empty(100, 3, 2)
     x, y, valid, count = samples_of(mem)
     assert x.shape == (100, 3) and y.shape == (100, 2)
     assert not valid.any() and count == 0
-    beta = np.asarray(llr.query(mem, as32([0.0, 0.0, 0.0]), as32(W), 30, as32(RIDGE), PERIODIC))
+    beta = np.asarray(
+        llr.query(spec_of(mem, 30, PERIODIC), mem, as32([0.0, 0.0, 0.0]), as32(W), as32(RIDGE))
+    )
     assert np.all(np.isfinite(beta))
 
 
@@ -273,7 +282,15 @@ def test_identical_actions_are_finite(rng):
     # every action identical (saturated): the action column is collinear with the ones row
     x_same = x.copy()
     x_same[:, 2] = 3.0
-    beta = np.asarray(llr.query(make_memory(x_same, y), q, as32(W), 30, as32(RIDGE), PERIODIC))
+    beta = np.asarray(
+        llr.query(
+            spec_of(make_memory(x_same, y), 30, PERIODIC),
+            make_memory(x_same, y),
+            q,
+            as32(W),
+            as32(RIDGE),
+        )
+    )
     assert np.all(np.isfinite(beta))
     # the state part of the fit is still well determined: compare it with least squares on the
     # state inputs alone (the action carries no information)
@@ -299,10 +316,14 @@ def test_duplicate_samples_are_finite(sample):
     x = np.repeat(np.array([sample]), 60, axis=0)
     y = np.repeat(np.array([[0.3, -0.2]]), 60, axis=0)
     mem = make_memory(x, y)
-    beta = np.asarray(llr.query(mem, as32([0.1, 0.0, 0.0]), as32(W), 30, as32(RIDGE), PERIODIC))
+    beta = np.asarray(
+        llr.query(spec_of(mem, 30, PERIODIC), mem, as32([0.1, 0.0, 0.0]), as32(W), as32(RIDGE))
+    )
     assert np.all(np.isfinite(beta)), beta
     # a query exactly on the duplicated sample predicts its output
-    beta = np.asarray(llr.query(mem, as32(sample), as32(W), 30, as32(RIDGE), PERIODIC))
+    beta = np.asarray(
+        llr.query(spec_of(mem, 30, PERIODIC), mem, as32(sample), as32(W), as32(RIDGE))
+    )
     assert np.all(np.isfinite(beta)), beta
     np.testing.assert_allclose(beta[:, 3], [0.3, -0.2], rtol=1e-4, atol=1e-5)
 
@@ -316,11 +337,11 @@ W2 = as32([1.0, 0.1])
 def insert(mem, x, y, rule, key=0, enabled=True, w=W2):
     """Insert with the uniform draw for the random rule made from an integer seed."""
     u = jax.random.uniform(jax.random.PRNGKey(key))
-    return llr.insert(mem, as32(x), as32(y), w, P2, rule, u, enabled)
+    return llr.insert(spec_of(mem, 1, P2, replace=rule), mem, as32(x), as32(y), w, u, enabled)
 
 
 def filled(rule, n_slots=4):
-    mem = llr.init(n_slots, 2, 1)
+    mem = empty(n_slots, 2, 1)
     xs = [[-2.0 + i, 2.0 * i] for i in range(n_slots)]
     for i, x in enumerate(xs):
         mem = insert(mem, x, [float(i)], rule, key=i)
@@ -329,7 +350,7 @@ def filled(rule, n_slots=4):
 
 @pytest.mark.parametrize("rule", llr.REPLACEMENT_RULES)
 def test_insert_fills_slots_in_order(rule):
-    mem = llr.init(4, 2, 1)
+    mem = empty(4, 2, 1)
     for i in range(4):
         mem = insert(mem, [0.1 * i, float(i)], [10.0 + i], rule, key=i)
         x, y, valid, count = samples_of(mem)
@@ -374,7 +395,7 @@ def test_nearest_replaces_the_closest_stored_sample():
 
 
 def test_nearest_replacement_uses_the_wrapped_angle():
-    mem = llr.init(3, 2, 1)
+    mem = empty(3, 2, 1)
     for i, x in enumerate([[-PI + 0.01, 0.0], [PI - 0.6, 0.0], [0.0, 0.0]]):
         mem = insert(mem, x, [float(i)], "nearest")
     mem = insert(mem, [PI - 0.01, 0.0], [9.0], "nearest")
@@ -402,7 +423,14 @@ def test_random_replaces_some_slot():
 def test_random_slot_follows_the_uniform_draw():
     mem, _ = filled("random")
     for u, slot in [(0.0, 0), (0.24, 0), (0.26, 1), (0.74, 2), (0.999999, 3)]:
-        assert int(llr.insert_slot(mem, as32([0.0, 0.0]), W2, P2, "random", jnp.float32(u))) == slot
+        assert (
+            int(
+                llr.insert_slot(
+                    spec_of(mem, 1, P2, replace="random"), mem, as32([0.0, 0.0]), W2, jnp.float32(u)
+                )
+            )
+            == slot
+        )
 
 
 @pytest.mark.parametrize("rule", llr.REPLACEMENT_RULES)
@@ -411,7 +439,7 @@ def test_insert_disabled_leaves_memory_unchanged(rule, full):
     if full:
         mem, _ = filled(rule)
     else:
-        mem = insert(llr.init(4, 2, 1), [0.1, 0.2], [0.3], rule)
+        mem = insert(empty(4, 2, 1), [0.1, 0.2], [0.3], rule)
     for enabled in (False, jnp.asarray(False), jnp.asarray(0.0) > 0):
         m2 = insert(mem, [1.5, -3.0], [9.0], rule, key=3, enabled=enabled)
         for a, b in zip(samples_of(m2), samples_of(mem), strict=True):
@@ -419,8 +447,10 @@ def test_insert_disabled_leaves_memory_unchanged(rule, full):
 
 
 def test_insert_jits_with_traced_enabled():
-    fn = jax.jit(lambda mem, x, y, e: llr.insert(mem, x, y, W2, P2, "fifo", 0.5, e))
-    mem = llr.init(3, 2, 1)
+    fn = jax.jit(
+        lambda mem, x, y, e: llr.insert(spec_of(mem, 1, P2, replace="fifo"), mem, x, y, W2, 0.5, e)
+    )
+    mem = empty(3, 2, 1)
     mem = fn(mem, as32([0.0, 1.0]), as32([2.0]), jnp.asarray(True))
     mem = fn(mem, as32([5.0, 5.0]), as32([5.0]), jnp.asarray(False))
     x, _, valid, count = samples_of(mem)
@@ -456,12 +486,20 @@ def test_no_extrapolation_inside_the_box_is_the_fit_and_outside_the_nearest_samp
     mem = make_memory(x, y)
     k = 20
     q_in = jnp.asarray([0.3, 0.5, 0.2], jnp.float32)
-    fit, _, _ = llr.query_with_neighbours(mem, q_in, jnp.asarray(W), k, RIDGE, PERIODIC)
-    robust, _, _ = llr.query_with_neighbours(mem, q_in, jnp.asarray(W), k, RIDGE, PERIODIC, False)
+    fit, _, _ = llr.query_with_neighbours(
+        spec_of(mem, k, PERIODIC), mem, q_in, jnp.asarray(W), RIDGE
+    )
+    robust, _, _ = llr.query_with_neighbours(
+        spec_of(mem, k, PERIODIC, extrapolate=False), mem, q_in, jnp.asarray(W), RIDGE
+    )
     np.testing.assert_array_equal(np.asarray(robust), np.asarray(fit))
     q_out = np.array([0.3, 40.0, 0.2])
     robust, _, _ = llr.query_with_neighbours(
-        mem, jnp.asarray(q_out, jnp.float32), jnp.asarray(W), k, RIDGE, PERIODIC, False
+        spec_of(mem, k, PERIODIC, extrapolate=False),
+        mem,
+        jnp.asarray(q_out, jnp.float32),
+        jnp.asarray(W),
+        RIDGE,
     )
     d = x - q_out
     d[:, 0] = (d[:, 0] + PI) % (2 * PI) - PI
@@ -479,6 +517,8 @@ def test_no_extrapolation_ignores_empty_slots(rng):
     y[:3, 0] = [5.0, 6.0, 7.0]
     mem = make_memory(x, y, valid=np.arange(50) < 3)
     q = jnp.asarray([0.0, 0.0, 0.0], jnp.float32)  # outside the 3 samples' box, next to the empties
-    beta, _, weight = llr.query_with_neighbours(mem, q, jnp.asarray(W), 10, RIDGE, PERIODIC, False)
+    beta, _, weight = llr.query_with_neighbours(
+        spec_of(mem, 10, PERIODIC, extrapolate=False), mem, q, jnp.asarray(W), RIDGE
+    )
     assert float(jnp.sum(weight)) == 3.0
     np.testing.assert_allclose(np.asarray(beta), [[0.0, 0.0, 0.0, 5.0]])

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from llrhelp import empty, spec_of
 
 from vgbp_jax import agents, config, envs
 from vgbp_jax.agents.base import Transition
@@ -113,7 +114,9 @@ def test_l1_distance_and_nearest(rng, q):
     want = dist_np(x, q, W3, P3, "l1")
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     k = 30
-    idx, weight = llr.nearest(mem, jnp.asarray(q, jnp.float32), jnp.asarray(W3), k, P3, "l1")
+    idx, weight = llr.nearest(
+        spec_of(mem, k, P3, metric="l1"), mem, jnp.asarray(q, jnp.float32), jnp.asarray(W3)
+    )
     order = np.argsort(want)
     assert want[order[k]] - want[order[k - 1]] > 1e-4  # no near-tie at the K-th neighbour
     assert sorted(np.asarray(idx).tolist()) == sorted(order[:k].tolist())
@@ -128,7 +131,9 @@ def test_l1_query_is_the_fit_on_the_l1_neighbours(rng, x64):
     for q in QUERIES:
         order = np.argsort(dist_np(x, q, W3, P3, "l1"))[:30]
         want = fit_np(offsets_np(x[order], q, P3), y[order], 1e-6)
-        got = llr.query(mem, jnp.asarray(q), jnp.asarray(W3), 30, 1e-6, P3, "l1")
+        got = llr.query(
+            spec_of(mem, 30, P3, metric="l1"), mem, jnp.asarray(q), jnp.asarray(W3), 1e-6
+        )
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-8, atol=1e-9)
 
 
@@ -141,9 +146,20 @@ def test_l1_nearest_replacement_and_robust_constant():
     mem = as_memory(x, y)
     q = jnp.zeros(2, jnp.float32)
     for metric, slot in (("l1", 0), ("euclidean", 1)):
-        assert int(llr.insert_slot(mem, q, jnp.asarray(W2), P2, "nearest", 0.0, metric)) == slot
+        assert (
+            int(
+                llr.insert_slot(
+                    spec_of(mem, 1, P2, replace="nearest", metric=metric),
+                    mem,
+                    q,
+                    jnp.asarray(W2),
+                    0.0,
+                )
+            )
+            == slot
+        )
         beta, _, _ = llr.query_with_neighbours(
-            mem, q, jnp.asarray(W2), 2, 1e-6, P2, False, metric
+            spec_of(mem, 2, P2, extrapolate=False, metric=metric), mem, q, jnp.asarray(W2), 1e-6
         )  # q is outside the box of the 2 nearest (all theta > 0): the nearest's output
         np.testing.assert_allclose(np.asarray(beta), [[0.0, 0.0, y[slot, 0]]])
 
@@ -157,8 +173,8 @@ def test_refit_neighbours_matches_numpy(rng, x64, n_valid):
     valid = np.arange(200) < n_valid
     mem = as_memory(x, y, valid, dtype=jnp.float64)
     q, k, ridge = np.array([0.4, 3.0, -0.5]), 12, 1e-6
-    idx, weight = llr.nearest(mem, jnp.asarray(q), jnp.asarray(W3), k, P3)
-    got = llr.refit_neighbours(mem, jnp.asarray(q), idx, weight, ridge, P3)
+    idx, weight = llr.nearest(spec_of(mem, k, P3), mem, jnp.asarray(q), jnp.asarray(W3))
+    got = llr.refit_neighbours(spec_of(mem, len(idx), P3), mem, jnp.asarray(q), idx, weight, ridge)
     order = np.argsort(dist_np(x[:n_valid], q, W3, P3, "euclidean"))[:k]
     dx = offsets_np(x[order], q, P3)
     beta = fit_np(dx, y[order], ridge)
@@ -167,7 +183,9 @@ def test_refit_neighbours_matches_numpy(rng, x64, n_valid):
     np.testing.assert_allclose(np.asarray(got.y).T, want, rtol=1e-9, atol=1e-9)
     assert np.abs(want - y).max() > 1e-2  # y is not affine: the refit changed the neighbours
     np.testing.assert_array_equal(np.asarray(got.x), np.asarray(mem.x))
-    off = llr.refit_neighbours(mem, jnp.asarray(q), idx, weight, ridge, P3, enabled=False)
+    off = llr.refit_neighbours(
+        spec_of(mem, len(idx), P3), mem, jnp.asarray(q), idx, weight, ridge, enabled=False
+    )
     np.testing.assert_array_equal(np.asarray(off.y), np.asarray(mem.y))
 
 
@@ -176,8 +194,10 @@ def test_refit_keeps_the_outputs_of_a_robust_query(rng, x64):
     x, y = random_memory(rng)
     mem = as_memory(x, y, dtype=jnp.float64)
     for q, inside in (([0.4, 3.0, -0.5], True), ([0.4, 40.0, -0.5], False)):
-        idx, weight = llr.nearest(mem, jnp.asarray(q), jnp.asarray(W3), 12, P3)
-        got = llr.refit_neighbours(mem, jnp.asarray(q), idx, weight, 1e-6, P3, extrapolate=False)
+        idx, weight = llr.nearest(spec_of(mem, 12, P3), mem, jnp.asarray(q), jnp.asarray(W3))
+        got = llr.refit_neighbours(
+            spec_of(mem, len(idx), P3, extrapolate=False), mem, jnp.asarray(q), idx, weight, 1e-6
+        )
         changed = bool(np.any(np.asarray(got.y) != np.asarray(mem.y)))
         assert changed == inside
 
@@ -196,11 +216,13 @@ def test_update_redundancy_matches_numpy(rng, x64, rule, metric, extrapolate):
     for q in ([0.4, 3.0, -0.5], [0.4, 40.0, -0.5]):  # inside, and outside the neighbours' box
         y_new = np.array([0.3, -1.2])
         q = np.asarray(q)
-        idx, weight = llr.nearest(mem, jnp.asarray(q), jnp.asarray(W3), k, P3, metric)
+        idx, weight = llr.nearest(
+            spec_of(mem, k, P3, metric=metric), mem, jnp.asarray(q), jnp.asarray(W3)
+        )
+        spec = spec_of(mem, k, P3, replace=rule, extrapolate=extrapolate, metric=metric)
         got_mem, got_new = llr.update_redundancy(
-            mem, jnp.asarray(q), jnp.asarray(y_new), idx, weight, jnp.asarray(W3), ridge, P3,
-            rule, extrapolate, metric,
-        )  # fmt: skip
+            spec, mem, jnp.asarray(q), jnp.asarray(y_new), idx, weight, jnp.asarray(W3), ridge
+        )
         want = {"X": x.copy(), "Y": y.copy(), "M": measure.copy(), "count": 100}
         big = {**want, "X": np.concatenate([x, np.zeros((1, 3))])}  # room for the new sample
         big["Y"] = np.concatenate([y, np.zeros((1, 2))])
@@ -214,11 +236,27 @@ def test_update_redundancy_matches_numpy(rng, x64, rule, metric, extrapolate):
 def test_redundant_slot_is_the_smallest_measure():
     mem = as_memory(np.zeros((5, 2)), np.zeros((5, 1)), measure=[0.5, 0.2, 0.9, 0.1, 0.3])
     q = jnp.zeros(2, jnp.float32)
-    assert int(llr.insert_slot(mem, q, jnp.asarray(W2), P2, "redundant", 0.0)) == 3
+    assert (
+        int(llr.insert_slot(spec_of(mem, 1, P2, replace="redundant"), mem, q, jnp.asarray(W2), 0.0))
+        == 3
+    )
     partial = mem._replace(count=jnp.int32(2), valid=jnp.arange(5) < 2)
-    assert int(llr.insert_slot(partial, q, jnp.asarray(W2), P2, "misfit", 0.0)) == 2
+    assert (
+        int(
+            llr.insert_slot(
+                spec_of(partial, 1, P2, replace="misfit"), partial, q, jnp.asarray(W2), 0.0
+            )
+        )
+        == 2
+    )
     with pytest.raises(ValueError, match="redundancy=True"):
-        llr.insert_slot(mem._replace(measure=None), q, jnp.asarray(W2), P2, "redundant", 0.0)
+        llr.insert_slot(
+            spec_of(mem._replace(measure=None), 1, P2, replace="redundant"),
+            mem._replace(measure=None),
+            q,
+            jnp.asarray(W2),
+            0.0,
+        )
 
 
 # --- the whole insertion, over a stream of samples -----------------------------------------------
@@ -237,16 +275,15 @@ def test_insert_stream_matches_numpy(rng, x64, rule, refit, metric, extrapolate)
     """120 insertions into 25 slots (K = 6): every slot, output and measure as NumPy's."""
     n_slots, k, ridge = 25, 6, 1e-6
     redundancy = rule in llr.REDUNDANCY_RULES
-    mem = llr.init(n_slots, 3, 2, jnp.float64, redundancy)
+    mem = empty(n_slots, 3, 2, jnp.float64, replace="redundant" if redundancy else "fifo")
     ref_mem = {"X": np.zeros((n_slots, 3)), "Y": np.zeros((n_slots, 2))}
     ref_mem |= {"M": np.zeros(n_slots), "count": 0}
 
     @jax.jit
     def step(mem, x, y):
-        return llr.insert(
-            mem, x, y, jnp.asarray(W3), P3, rule, 0.0, True,
-            k=k, ridge=ridge, refit=refit, extrapolate=extrapolate, metric=metric,
-        )  # fmt: skip
+        rules = dict(replace=rule, refit=refit, extrapolate=extrapolate, metric=metric)
+        spec = spec_of(mem, k, P3, **rules)
+        return llr.insert(spec, mem, x, y, jnp.asarray(W3), 0.0, True, ridge=ridge)
 
     xs, ys = random_memory(rng, 120)
     for x, y in zip(xs, ys, strict=True):
@@ -258,19 +295,24 @@ def test_insert_stream_matches_numpy(rng, x64, rule, refit, metric, extrapolate)
         np.testing.assert_allclose(np.asarray(mem.measure), ref_mem["M"], rtol=1e-7, atol=1e-12)
     assert int(mem.count) == 120
     # the options matter: without the refit and with fifo the memory ends otherwise
-    plain = llr.init(n_slots, 3, 2, jnp.float64)
+    plain = empty(n_slots, 3, 2, jnp.float64)
     for x, y in zip(xs, ys, strict=True):
-        plain = llr.insert(plain, jnp.asarray(x), jnp.asarray(y), jnp.asarray(W3), P3, "fifo")
+        plain = llr.insert(
+            spec_of(plain, 1, P3, replace="fifo"),
+            plain,
+            jnp.asarray(x),
+            jnp.asarray(y),
+            jnp.asarray(W3),
+        )
     assert not np.allclose(np.asarray(plain.y), np.asarray(mem.y))
 
 
 def test_masked_insert_changes_nothing(rng):
     x, y = random_memory(rng, 30)
     mem = as_memory(x, y, measure=rng.uniform(0, 1, 30))
-    out = llr.insert(
-        mem, jnp.asarray([0.1, 0.2, 0.3], jnp.float32), jnp.asarray([1.0, 2.0], jnp.float32),
-        jnp.asarray(W3), P3, "redundant", 0.0, jnp.asarray(False), k=5, ridge=1e-6, refit=True,
-    )  # fmt: skip
+    spec = spec_of(mem, 5, P3, replace="redundant", refit=True)
+    x_new, y_new = jnp.asarray([0.1, 0.2, 0.3], jnp.float32), jnp.asarray([1.0, 2.0], jnp.float32)
+    out = llr.insert(spec, mem, x_new, y_new, jnp.asarray(W3), 0.0, jnp.asarray(False), ridge=1e-6)
     for a, b in zip(out, mem, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -434,9 +476,12 @@ def check_robust_weights(rng, q) -> bool:
     by brute force, the box test, the nearest). Returns whether q was inside."""
     x, y = random_memory(rng)
     mem, k = as_memory(x, y), 12
-    args = (mem, jnp.asarray(q, jnp.float32), jnp.asarray(W3, jnp.float32), k, 1e-6, PERIODIC3)
-    _, idx, weight = llr.query_with_neighbours(*args, extrapolate=False, robust_nearest=True)
-    _, idx_all, weight_all = llr.query_with_neighbours(*args, extrapolate=False)
+    args = (mem, jnp.asarray(q, jnp.float32), jnp.asarray(W3, jnp.float32), 1e-6)
+    robust = spec_of(mem, k, PERIODIC3, extrapolate=False, robust_nearest=True)
+    _, idx, weight = llr.query_with_neighbours(robust, *args)
+    _, idx_all, weight_all = llr.query_with_neighbours(
+        spec_of(mem, k, PERIODIC3, extrapolate=False), *args
+    )
     np.testing.assert_array_equal(idx, idx_all)
     np.testing.assert_array_equal(weight_all, np.ones(k))
     d = dist_np(x, q, W3, PERIODIC3, "euclidean")

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from llrhelp import spec_of
 
 from vgbp_jax import config, experiment
 from vgbp_jax.approx import llr, lstd, rbf
@@ -46,7 +47,11 @@ def test_bench_llr_query_full_memory(benchmark):
     )
     w = jnp.array([1.0, 0.1, 1.0])
     q = jnp.zeros((SEEDS, 3))
-    fn = _block(jax.jit(jax.vmap(lambda m, q: llr.query(m, q, w, 30, 1e-6, (True, False, False)))))
+    fn = _block(
+        jax.jit(
+            jax.vmap(lambda m, q: llr.query(spec_of(m, 30, (True, False, False)), m, q, w, 1e-6))
+        )
+    )
     fn(mem, q)
     assert benchmark(fn, mem, q).shape == (SEEDS, 2, 4)
 

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from llrhelp import spec_of
 
 from vgbp_jax import config, executables, experiment, native
 from vgbp_jax.approx import llr
@@ -132,8 +133,10 @@ def test_derivatives_through_a_query_are_those_with_top_k(rng, monkeypatch):
     mem = llr.LLRMemory(jnp.asarray(x.T), jnp.asarray(y.T), jnp.ones(200, bool), jnp.int32(200))
     w = jnp.array([1.0, 0.1, 1.0])
 
+    spec = spec_of(mem, 20, (True, False, False), select=native.smallest_k)
+
     def predicted(q):
-        return llr.query(mem, q, w, 20, jnp.float32(1e-6), (True, False, False))[:, -1].sum()
+        return llr.query(spec, mem, q, w, jnp.float32(1e-6))[:, -1].sum()
 
     q = jnp.array([0.3, 1.0, 0.5])
     with_kernel = np.asarray(jax.grad(lambda q: predicted(q))(q))

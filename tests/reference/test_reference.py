@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from llrhelp import empty, spec_of
 
 from vgbp_jax import agents, config, envs
 from vgbp_jax import reference as ref
@@ -131,7 +132,13 @@ def test_llr_query_matches_jax_x64(rng, n_insert, x64):
     for q in queries:
         got = ref.llr_query(mem, q, w, k, 1e-6, periodic)
         want = np.asarray(
-            llr.query(jmem, jnp.asarray(q, F64), jnp.asarray(w, F64), k, F64(1e-6), periodic)
+            llr.query(
+                spec_of(jmem, k, periodic),
+                jmem,
+                jnp.asarray(q, F64),
+                jnp.asarray(w, F64),
+                F64(1e-6),
+            )
         )
         assert got.shape == (2, 4)
         np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-10)
@@ -151,18 +158,17 @@ def test_llr_fit_is_eq_21_for_small_ridge(rng):
 
 def test_llr_fifo_replacement_matches_jax():
     mem = ref.LLRMemory(10, 3, 2)
-    jmem = llr.init(10, 3, 2, jnp.float32)
+    jmem = empty(10, 3, 2, jnp.float32)
     for i in range(23):
         x = np.array([0.1 * i, float(i), -float(i)])
         y = np.array([float(i), 2.0 * i])
         mem.insert(x, y)
         jmem = llr.insert(
+            spec_of(jmem, 1, (True, False, False), replace="fifo"),
             jmem,
             jnp.asarray(x, jnp.float32),
             jnp.asarray(y, jnp.float32),
             jnp.ones(3),
-            (True, False, False),
-            "fifo",
         )
     np.testing.assert_allclose(mem.x, np.asarray(jmem.x).T, rtol=1e-6)
     np.testing.assert_allclose(mem.y, np.asarray(jmem.y).T, rtol=1e-6)

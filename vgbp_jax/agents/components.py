@@ -22,10 +22,31 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from vgbp_jax import native
 from vgbp_jax.agents import rates
 from vgbp_jax.agents.base import Transition
 from vgbp_jax.approx import llr, lstd, rbf
 from vgbp_jax.envs.base import wrap_periodic
+
+
+def memory_spec(
+    static: dict[str, Any], prefix: str, periodic, outputs: int, **rules
+) -> llr.LLRSpec:
+    """The LLR memory that the settings ``PREFIX.*`` describe (``model``, ``critic`` or
+    ``actor``; Tables II and IV), with the compiled k-NN kernel as its neighbour selection (the
+    same indices as ``lax.top_k``, faster); ``rules``: the spec's fields that only some memories
+    have settings for (``extrapolate``, ``robust_nearest``)."""
+    return llr.LLRSpec(
+        slots=static[f"{prefix}.memory"],
+        neighbours=static[f"{prefix}.neighbours"],
+        periodic=tuple(periodic),
+        outputs=outputs,
+        replace=static[f"{prefix}.replace"],
+        metric=static[f"{prefix}.metric"],
+        refit=static[f"{prefix}.refit"],
+        select=native.smallest_k,
+        **rules,
+    )
 
 
 class ProcessModel(NamedTuple):
@@ -48,14 +69,12 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
     if static.get("model.kind", "llr") == "exact":
         return exact_model(env)
     d, n_a = env.state_dim, env.action_dim
-    n_mem, k_nn, rule = static["model.memory"], static["model.neighbours"], static["model.replace"]
-    metric = static.get("model.metric", "euclidean")
-    refit = static.get("model.refit", False)
     state_periodic = jnp.asarray(env.periodic())
-    periodic = env.periodic() + (False,) * n_a  # the action is not an angle
+    # inputs (s, a), the action not an angle; outputs s_{k+1} - s_k
+    spec = memory_spec(static, "model", env.periodic() + (False,) * n_a, d)
 
     def init(hp):
-        return llr.init(n_mem, d + n_a, d, hp["gamma"].dtype, rule in llr.REDUNDANCY_RULES)
+        return llr.init(spec, hp["gamma"].dtype)
 
     def insert(mem, tr: Transition, u, hp):
         """Algorithm 1 line 10: store (s_k, a_k | s_{k+1} - s_k). The model predicts the state
@@ -64,26 +83,13 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
         m = hp["model"]
         x = jnp.concatenate([tr.s, tr.a])
         y = wrap_periodic(tr.s_next - tr.s, state_periodic)
-        return llr.insert(
-            mem,
-            x,
-            y,
-            m["scaling"],
-            periodic,
-            rule,
-            u,
-            tr.mask > 0,
-            k=k_nn,
-            ridge=m["ridge"],
-            refit=refit,
-            metric=metric,
-        )
+        return llr.insert(spec, mem, x, y, m["scaling"], u, tr.mask > 0, ridge=m["ridge"])
 
     def local_fit(mem, s, a, hp):
         """Eq. (32) around (s, a): [beta^P_s | beta^P_a | predicted s_{k+1} - s_k]."""
         m = hp["model"]
         q = jnp.concatenate([s, a])
-        return llr.query(mem, q, m["scaling"], k_nn, m["ridge"], periodic, metric)
+        return llr.query(spec, mem, q, m["scaling"], m["ridge"])
 
     def input_jacobian(mem, s, a, hp):
         """beta^P_a = d s_{k+1} / d a (eq. (32)) of the local fit around (s, a), d x n_a."""
@@ -123,7 +129,7 @@ def exact_model(env) -> ProcessModel:
         return jnp.concatenate([jax.jacfwd(difference)(x), difference(x)[:, None]], axis=1)
 
     def init(hp):  # an empty one-slot memory: the agents' state keeps its structure
-        return llr.init(1, d + env.action_dim, d, hp["gamma"].dtype, False)
+        return llr.init(llr.LLRSpec(1, 1, (False,) * (d + env.action_dim), d), hp["gamma"].dtype)
 
     def insert(mem, tr, u, hp):
         return mem
@@ -145,8 +151,8 @@ class Critic(NamedTuple):
     """A state-value function V(s) and what it learns from.
 
     - ``init(hp) -> state``
-    - ``at(state, s, hp) -> (dV/ds, state)``: the gradient at the state the agent acts in; the state
-      may cache what the next ``observe`` needs about s (so it is not looked up twice)
+    - ``visit(state, s, hp) -> (dV/ds, state)``: the gradient at the state the agent acts in; the
+      state may cache what the next ``observe`` needs about s (so it is not looked up twice)
     - ``gradient(state, s, hp) -> dV/ds``: the same without the cache (greedy-policy evaluations)
     - ``observe(state, transition, u, hp) -> (state, dV/ds(s_{k+1}))``: per-step learning, with
       the gradient at the next state under the parameters before this step's update (``u`` is a
@@ -159,7 +165,7 @@ class Critic(NamedTuple):
     """
 
     init: Callable
-    at: Callable
+    visit: Callable
     gradient: Callable
     observe: Callable
     end_of_trial: Callable
@@ -208,7 +214,7 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
     def gradient(state, s, hp):
         return rbf.value_gradient(theta(state), grid(hp), s)  # eq. (34)
 
-    def at(state, s, hp):
+    def visit(state, s, hp):
         return gradient(state, s, hp), state
 
     def observe(state, tr: Transition, u, hp):
@@ -254,7 +260,7 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
         del centre
         return jax.vmap(lambda x: value(state, x, hp))(points)
 
-    return Critic(init, at, gradient, observe, end_of_trial, value, values_near)
+    return Critic(init, visit, gradient, observe, end_of_trial, value, values_near)
 
 
 class LSTDStepState(NamedTuple):
@@ -292,20 +298,20 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     negative. Traces restart each trial.
     """
     d = env.state_dim
-    n_mem, k_nn = static["critic.memory"], static["critic.neighbours"]
-    rule, schedule = static["critic.replace"], static["critic.schedule"]
-    sched_steps = static["critic.schedule_steps"]
+    schedule, sched_steps = static["critic.schedule"], static["critic.schedule_steps"]
     periodic = env.periodic()
     per_trial = static.get("critic.timing", "step") == "trial"
-    extrapolate = static.get("critic.extrapolate", True)
-    robust_nearest = static.get("critic.robust_nearest", False)
-    metric = static.get("critic.metric", "euclidean")
-    refit = static.get("critic.refit", False)
+    spec = memory_spec(
+        static,
+        "critic",
+        periodic,
+        1,
+        extrapolate=static["critic.extrapolate"],
+        robust_nearest=static["critic.robust_nearest"],
+    )
     # "target": the visit stores V(s_k) + delta; "eligible": it stores V(s_k) as one more
     # eligible sample, so this step's update moves it to V(s_k) + alpha delta ([6]'s code)
     eligible_insert = static.get("critic.insert", "target") == "eligible"
-    # [6]'s insertion steps (llr.admit): before the TD update, from the memory as it was
-    prepare = refit or rule in llr.REDUNDANCY_RULES
 
     def tx(hp):
         return rates.transformation(hp["critic"], schedule, sched_steps)
@@ -313,27 +319,25 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     def lookup(mem: llr.LLRMemory, s, hp):
         """(V(s), dV/ds, neighbour slots, weights) of the local fit at s."""
         c = hp["critic"]
-        beta, idx, weight = llr.query_with_neighbours(
-            mem, s, c["scaling"], k_nn, c["ridge"], periodic, extrapolate, metric, robust_nearest
-        )
+        beta, idx, weight = llr.query_with_neighbours(spec, mem, s, c["scaling"], c["ridge"])
         return beta[0, d], beta[0, :d], idx, weight
 
     def init(hp):
         dtype = hp["gamma"].dtype
-        mem = llr.init(n_mem, d, 1, dtype, rule in llr.REDUNDANCY_RULES)
+        mem = llr.init(spec, dtype)
         return LLRCriticState(
             memory=mem,
-            trace=jnp.zeros(n_mem, dtype),
+            trace=jnp.zeros(spec.slots, dtype),
             opt=tx(hp).init(mem.y),
             value=jnp.zeros((), dtype),
-            neighbours=jnp.zeros(k_nn, jnp.int32),
-            weight=jnp.zeros(k_nn, dtype),
+            neighbours=jnp.zeros(spec.neighbours, jnp.int32),
+            weight=jnp.zeros(spec.neighbours, dtype),
         )
 
     def gradient(state: LLRCriticState, s, hp):
         return lookup(state.memory, s, hp)[1]
 
-    def at(state: LLRCriticState, s, hp):
+    def visit(state: LLRCriticState, s, hp):
         v, grad, idx, weight = lookup(state.memory, s, hp)
         return grad, state._replace(value=v, neighbours=idx, weight=weight)
 
@@ -349,30 +353,24 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         # Eq. (15); state.value is V(s_k), looked up when the agent acted in s_k.
         delta = tr.mask * (tr.r + hp["gamma"] * (1.0 - tr.terminal) * v_next - state.value)
         new_value = (state.value + delta)[None]
-        measure = None
-        if prepare:  # the neighbours of s_k are those looked up when acting in s_k
-            mem, slot, measure = llr.admit(
-                mem,
-                tr.s,
-                new_value,
-                state.neighbours,
-                state.weight,
-                c["scaling"],
-                c["ridge"],
-                periodic,
-                rule,
-                u,
-                tr.mask > 0,
-                refit=refit,
-                extrapolate=extrapolate,
-                metric=metric,
-            )
+        # The visit's slot ([6]'s insertion steps first, where the spec has them: from the
+        # memory as it was, with the neighbours of s_k looked up when acting in s_k).
+        mem, slot, measure = llr.admit(
+            spec,
+            mem,
+            tr.s,
+            new_value,
+            state.neighbours,
+            state.weight,
+            c["scaling"],
+            c["ridge"],
+            u,
+            tr.mask > 0,
+        )
         # Eq. (16), replacing traces over the samples near s_k.
         decayed = hp["gamma"] * c["lambda"] * state.trace
         trace = decayed.at[state.neighbours].max(state.weight)
         trace = jnp.where(tr.mask > 0, trace, state.trace)
-        if not prepare:  # the rules here pick a slot by the inputs only, not the values
-            slot = llr.insert_slot(mem, tr.s, c["scaling"], periodic, rule, u, metric)
         if eligible_insert:
             mem = llr.write(mem, slot, tr.s, state.value[None], tr.mask > 0, measure)
             trace = jnp.where(tr.mask > 0, trace.at[slot].set(1.0), trace)
@@ -388,7 +386,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         if per_trial:  # ``critic.timing = "trial"``: the trial's TD steps, replayed in order
 
             def replay(state, tr):
-                _, state = at(state, tr.s, hp)
+                _, state = visit(state, tr.s, hp)
                 return td_step(state, tr, jnp.zeros((), tr.r.dtype), hp)[0], None
 
             state, _ = jax.lax.scan(replay, state, traj)
@@ -402,7 +400,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
         offsets = jax.vmap(lambda x: llr.offsets(x[:, None], centre, periodic)[:, 0])(points)
         return v + offsets @ grad  # eq. (33) around the centre
 
-    return Critic(init, at, gradient, observe, end_of_trial, value, values_near)
+    return Critic(init, visit, gradient, observe, end_of_trial, value, values_near)
 
 
 CRITICS = {

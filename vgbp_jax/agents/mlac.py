@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from vgbp_jax.agents import rates
 from vgbp_jax.agents.base import Agent, Transition, explore, gaussian_draw
-from vgbp_jax.agents.components import make_critic, process_model
+from vgbp_jax.agents.components import make_critic, memory_spec, process_model
 from vgbp_jax.approx import llr
 
 
@@ -62,15 +62,16 @@ class MLACState(NamedTuple):
 
 def make(static: dict[str, Any], env) -> Agent:
     d, n_a = env.state_dim, env.action_dim
-    n_mem, k_nn = static["actor.memory"], static["actor.neighbours"]
-    rule = static["actor.replace"]
     gradient_at = static["actor.gradient_at"]
     reward_term, store = static["actor.reward_term"], static["actor.store"]
-    extrapolate = static["actor.extrapolate"]
-    robust_nearest = static.get("actor.robust_nearest", False)
-    metric, refit = static.get("actor.metric", "euclidean"), static.get("actor.refit", False)
-    prepare = refit or rule in llr.REDUNDANCY_RULES  # [6]'s insertion steps (llr.admit)
-    periodic = env.periodic()
+    spec = memory_spec(
+        static,
+        "actor",
+        env.periodic(),
+        n_a,
+        extrapolate=static["actor.extrapolate"],
+        robust_nearest=static["actor.robust_nearest"],
+    )
     critic, model = make_critic(static, env), process_model(static, env)
 
     def tx(hp):
@@ -81,9 +82,7 @@ def make(static: dict[str, Any], env) -> Agent:
     def policy(mem: llr.LLRMemory, s, hp):
         """pi(s): the actor's local affine fit at s (eq. (22)), saturated; and its neighbours."""
         x = hp["actor"]
-        beta, idx, weight = llr.query_with_neighbours(
-            mem, s, x["scaling"], k_nn, x["ridge"], periodic, extrapolate, metric, robust_nearest
-        )
+        beta, idx, weight = llr.query_with_neighbours(spec, mem, s, x["scaling"], x["ridge"])
         a_max = hp["env"].a_max
         return jnp.clip(beta[:, d], -a_max, a_max), idx, weight
 
@@ -98,14 +97,14 @@ def make(static: dict[str, Any], env) -> Agent:
     def init(key, hp):
         del key
         dtype = hp["gamma"].dtype
-        mem = llr.init(n_mem, d, n_a, dtype, rule in llr.REDUNDANCY_RULES)
+        mem = llr.init(spec, dtype)
         params = {"memory": mem.y, "new": jnp.zeros(n_a, dtype)}
         actor = Actor(
             mem,
             tx(hp).init(params),
             jnp.zeros(n_a, dtype),
-            jnp.zeros(k_nn, jnp.int32),
-            jnp.zeros(k_nn, dtype),
+            jnp.zeros(spec.neighbours, jnp.int32),
+            jnp.zeros(spec.neighbours, dtype),
         )
         return MLACState(critic.init(hp), actor, model.init(hp))
 
@@ -116,7 +115,7 @@ def make(static: dict[str, Any], env) -> Agent:
         return gaussian_draw(key, n_a, hp["gamma"].dtype)
 
     def act(state: MLACState, s, noise, k, hp):
-        _, critic_state = critic.at(state.critic, s, hp)  # remembers V(s) for the TD error
+        _, critic_state = critic.visit(state.critic, s, hp)  # remembers V(s) for the TD error
         a, idx, weight = policy(state.actor.memory, s, hp)
         actor = state.actor._replace(action=a, neighbours=idx, weight=weight)
         x = hp["explore"]
@@ -140,23 +139,20 @@ def make(static: dict[str, Any], env) -> Agent:
         mem = actor.memory
         stored = tr.a if store == "applied" else actor.action
         x = hp["actor"]
-        if prepare:  # as [6]'s code: insertion (with the action before its step), then the step
-            mem, slot, measure = llr.admit(
-                mem,
-                tr.s,
-                stored,
-                actor.neighbours,
-                actor.weight,
-                x["scaling"],
-                x["ridge"],
-                periodic,
-                rule,
-                noise["u"],
-                tr.mask > 0,
-                refit=refit,
-                extrapolate=extrapolate,
-                metric=metric,
-            )
+        # As [6]'s code: the new sample's slot (and its insertion steps, with the action before
+        # its step), then the step, then the write.
+        mem, slot, measure = llr.admit(
+            spec,
+            mem,
+            tr.s,
+            stored,
+            actor.neighbours,
+            actor.weight,
+            x["scaling"],
+            x["ridge"],
+            noise["u"],
+            tr.mask > 0,
+        )
         # Eq. (18): the K neighbours of s_k and the new sample move along g.
         direction = {
             "memory": jnp.zeros_like(mem.y).at[:, actor.neighbours].add(g[:, None] * actor.weight),
@@ -166,20 +162,7 @@ def make(static: dict[str, Any], env) -> Agent:
         params, opt = rates.ascend(tx(hp), params, direction, actor.opt)
         mem = mem._replace(y=jnp.clip(params["memory"], -a_max, a_max))
         new = jnp.clip(params["new"], -a_max, a_max)
-        if prepare:
-            mem = llr.write(mem, slot, tr.s, new, tr.mask > 0, measure)
-        else:
-            mem = llr.insert(
-                mem,
-                tr.s,
-                new,
-                x["scaling"],
-                periodic,
-                rule,
-                noise["u"],
-                tr.mask > 0,
-                metric=metric,
-            )
+        mem = llr.write(mem, slot, tr.s, new, tr.mask > 0, measure)
         return MLACState(critic_state, actor._replace(memory=mem, opt=opt), mem_p)
 
     def end_of_trial(state: MLACState, traj: Transition, hp):

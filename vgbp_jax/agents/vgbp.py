@@ -114,7 +114,7 @@ def make(static: dict[str, Any], env) -> Agent:
         return gaussian_draw(key, n_a, hp["gamma"].dtype)
 
     def act(state: VGBPState, s, noise, k, hp):
-        dv_ds, critic_state = critic.at(state.critic, s, hp)
+        dv_ds, critic_state = critic.visit(state.critic, s, hp)
         state = state._replace(critic=critic_state)
         x = hp["explore"]
         a = action(state, s, dv_ds, hp)

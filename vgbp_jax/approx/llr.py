@@ -32,17 +32,24 @@ Two more details of that code are options here (defaults: off): the neighbour se
 distance sum_j |W_j (x_ij - q_j)| (``metric = "l1"``; its ``gsl_blas_dasum`` over the weighted
 offsets), and the outputs of the new sample's neighbours replaced by the local fit at their own
 inputs when it is inserted (``refit_neighbours``).
+
+A memory's static description (size, K, which inputs are angles, its rules, and the k-NN
+selection to use) is one ``LLRSpec``; the traced hyperparameters, the input scaling W and the
+ridge, are passed to each call. The selection is a parameter so that this module needs nothing
+but JAX: the agents pass the faster compiled kernel of ``vgbp_jax.native``, which returns the same
+indices as the default ``smallest_k``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from vgbp_jax import native
 from vgbp_jax.envs.base import wrap_difference
 
 REPLACEMENT_RULES = ("nearest", "fifo", "random")  # the rules that need only the new sample
@@ -50,6 +57,44 @@ REDUNDANCY_RULES = ("redundant", "misfit")  # the rules that keep LLRMemory.meas
 METRICS = ("euclidean", "l1")
 # [6]'s code: a neighbour's measure moves 5% of the way to its measure against each new sample
 REDUNDANCY_DECAY = 0.95
+
+
+def smallest_k(d: Float[Array, " N"], k: int) -> Int[Array, " k"]:
+    """The indices of the k smallest entries of d, smallest first, ties by the lower index: the
+    default neighbour selection (``lax.top_k`` of -d)."""
+    return jax.lax.top_k(-d, k)[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class LLRSpec:
+    """What fixes an LLR memory's program: its shapes, the rules of its memory management and
+    the k-NN selection. Static (hashable, closed over by the compiled program); the input
+    scaling W and the ridge are traced hyperparameters, passed to each call."""
+
+    slots: int  # N, the samples the memory holds
+    neighbours: int  # K, the samples a query fits
+    periodic: tuple[bool, ...]  # per input component: an angle, whose offsets are wrapped
+    outputs: int  # m, the dimension of y
+    replace: str = "fifo"  # what a new sample overwrites once full: REPLACEMENT/REDUNDANCY_RULES
+    metric: str = "euclidean"  # the neighbour distance, METRICS
+    extrapolate: bool = True  # False: [6]'s constant model outside the neighbours' box
+    robust_nearest: bool = False  # with extrapolate False: only the nearest sample is eligible
+    refit: bool = False  # a new sample's neighbours take the local fit's outputs (``admit``)
+    select: Callable[[Array, int], Array] = smallest_k  # the k-NN selection: smallest_k's indices
+
+    @property
+    def inputs(self) -> int:
+        return len(self.periodic)
+
+    @property
+    def redundancy(self) -> bool:
+        """Whether the memory keeps a redundancy measure per sample (``REDUNDANCY_RULES``)."""
+        return self.replace in REDUNDANCY_RULES
+
+    @property
+    def prepares(self) -> bool:
+        """Whether an insertion first updates the new sample's neighbours (``admit``)."""
+        return self.refit or self.redundancy
 
 
 class LLRMemory(NamedTuple):
@@ -67,15 +112,15 @@ class LLRMemory(NamedTuple):
     measure: Float[Array, " N"] | None = None
 
 
-def init(n_slots: int, n_in: int, n_out: int, dtype=None, redundancy: bool = False) -> LLRMemory:
-    """An empty memory; ``redundancy`` True adds the per-sample measure (``REDUNDANCY_RULES``)."""
+def init(spec: LLRSpec, dtype=None) -> LLRMemory:
+    """An empty memory, with the per-sample measure where ``spec``'s rule keeps one."""
     dtype = dtype or jnp.result_type(float)
     return LLRMemory(
-        jnp.zeros((n_in, n_slots), dtype),
-        jnp.zeros((n_out, n_slots), dtype),
-        jnp.zeros(n_slots, bool),
+        jnp.zeros((spec.inputs, spec.slots), dtype),
+        jnp.zeros((spec.outputs, spec.slots), dtype),
+        jnp.zeros(spec.slots, bool),
         jnp.zeros((), jnp.int32),
-        jnp.zeros(n_slots, dtype) if redundancy else None,
+        jnp.zeros(spec.slots, dtype) if spec.redundancy else None,
     )
 
 
@@ -140,18 +185,11 @@ def offset_distance(
     raise ValueError(f"unknown metric {metric!r}")
 
 
-def nearest(
-    mem: LLRMemory,
-    q: Float[Array, " n"],
-    w: Float[Array, " n"],
-    k: int,
-    periodic: Sequence[bool],
-    metric: str = "euclidean",
-):
+def nearest(spec: LLRSpec, mem: LLRMemory, q: Float[Array, " n"], w: Float[Array, " n"]):
     """Indices of the K nearest valid samples and a 0/1 weight (0 for empty slots picked while the
     memory holds fewer than K samples)."""
-    d2 = jnp.where(mem.valid, distance_key(mem.x, q, w, periodic, metric), jnp.inf)
-    idx = native.smallest_k(d2, k)  # lax.top_k(-d2, k)'s indices, by a faster kernel
+    d2 = jnp.where(mem.valid, distance_key(mem.x, q, w, spec.periodic, spec.metric), jnp.inf)
+    idx = spec.select(d2, spec.neighbours)
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 
@@ -212,46 +250,39 @@ def fit(
 
 
 def query(
+    spec: LLRSpec,
     mem: LLRMemory,
     q: Float[Array, " n"],
     w: Float[Array, " n"],
-    k: int,
     ridge: Float[Array, ""],
-    periodic: Sequence[bool],
-    metric: str = "euclidean",
 ) -> Float[Array, "m n1"]:
     """Local affine model around q: columns 0..n-1 are dy/dx, the last is the prediction at q."""
-    return query_with_neighbours(mem, q, w, k, ridge, periodic, metric=metric)[0]
+    return query_with_neighbours(spec, mem, q, w, ridge)[0]
 
 
 def query_with_neighbours(
+    spec: LLRSpec,
     mem: LLRMemory,
     q: Float[Array, " n"],
     w: Float[Array, " n"],
-    k: int,
     ridge: Float[Array, ""],
-    periodic: Sequence[bool],
-    extrapolate: bool = True,
-    metric: str = "euclidean",
-    robust_nearest: bool = False,
 ):
     """``query``, and the neighbours it fitted: (beta, slot indices, 0/1 weights). A learner that
     updates the samples near q (the LLR critic's traces, the MLAC actor) needs them.
 
-    ``extrapolate`` False: a query outside the bounding box of its neighbours' inputs (in any
-    component) gets the nearest sample's output and zero slopes instead of the affine fit
-    (``no_extrapolation``), as the LLR of [6]'s public code does; with ``robust_nearest`` such a
-    query also returns the weight 1 for that nearest sample only, so a learner updates it alone,
-    as that code makes only the nearest sample of a "robust" query eligible. ``metric``: the
-    neighbour distance (``distance_key``)."""
-    idx, weight = nearest(mem, q, w, k, periodic, metric)
-    dx, y = offsets(mem.x[:, idx], q, periodic), mem.y[:, idx]
+    ``spec.extrapolate`` False: a query outside the bounding box of its neighbours' inputs (in
+    any component) gets the nearest sample's output and zero slopes instead of the affine fit
+    (``no_extrapolation``), as the LLR of [6]'s public code does; with ``spec.robust_nearest``
+    such a query also returns the weight 1 for that nearest sample only, so a learner updates it
+    alone, as that code makes only the nearest sample of a "robust" query eligible."""
+    idx, weight = nearest(spec, mem, q, w)
+    dx, y = offsets(mem.x[:, idx], q, spec.periodic), mem.y[:, idx]
     beta = fit(dx, y, weight, ridge)
-    if not extrapolate:
-        first = nearest_of(dx, weight, w, metric)
+    if not spec.extrapolate:
+        first = nearest_of(dx, weight, w, spec.metric)
         beta = no_extrapolation(beta, dx, weight, y[:, first])
-        if robust_nearest:
-            only_first = (jnp.arange(k) == first).astype(weight.dtype) * weight
+        if spec.robust_nearest:
+            only_first = (jnp.arange(spec.neighbours) == first).astype(weight.dtype) * weight
             weight = jnp.where(inside_box(dx, weight), weight, only_first)
     return beta, idx, weight
 
@@ -295,27 +326,26 @@ def predict(beta: Float[Array, "m n1"], dx: Float[Array, " n"]) -> Float[Array, 
 
 
 def insert_slot(
+    spec: LLRSpec,
     mem: LLRMemory,
     x: Float[Array, " n"],
     w: Float[Array, " n"],
-    periodic: Sequence[bool],
-    rule: str,
-    u: Float[Array, ""],
-    metric: str = "euclidean",
+    u: Float[Array, ""] | float = 0.0,
 ) -> Int[Array, ""]:
-    """The slot a new sample goes to: the next free one, else the one the replacement rule picks
-    (``u`` is a uniform draw in [0, 1), used by the ``random`` rule; ``metric`` is the distance
-    of the ``nearest`` rule). The ``redundant`` and ``misfit`` rules take the sample with the
-    smallest measure, the "most redundant" one of [6]'s ``LocLinReg::insert``
-    (``gsl_vector_min_index`` over its measure column); its neighbours' measures must have been
-    updated first (``update_redundancy``)."""
-    n_slots = mem.valid.shape[0]
+    """The slot a new sample goes to: the next free one, else the one the replacement rule
+    ``spec.replace`` picks (``u`` is a uniform draw in [0, 1), used by the ``random`` rule;
+    ``spec.metric`` is the distance of the ``nearest`` rule). The ``redundant`` and ``misfit``
+    rules take the sample with the smallest measure, the "most redundant" one of [6]'s
+    ``LocLinReg::insert`` (``gsl_vector_min_index`` over its measure column); its neighbours'
+    measures must have been updated first (``update_redundancy``)."""
+    n_slots, rule = mem.valid.shape[0], spec.replace
     if rule == "fifo":
         victim = mem.count % n_slots
     elif rule == "random":
+        u = jnp.asarray(u, x.dtype)
         victim = jnp.minimum(jnp.floor(u * n_slots).astype(jnp.int32), n_slots - 1)
     elif rule == "nearest":
-        victim = jnp.argmin(distance_key(mem.x, x, w, periodic, metric))
+        victim = jnp.argmin(distance_key(mem.x, x, w, spec.periodic, spec.metric))
     elif rule in REDUNDANCY_RULES:
         if mem.measure is None:
             raise ValueError(f"rule {rule!r} needs a memory made with init(..., redundancy=True)")
@@ -349,13 +379,12 @@ def write(
 
 
 def refit_neighbours(
+    spec: LLRSpec,
     mem: LLRMemory,
     q: Float[Array, " n"],
     idx: Int[Array, " K"],
     weight: Float[Array, " K"],
     ridge: Float[Array, ""],
-    periodic: Sequence[bool],
-    extrapolate: bool = True,
     enabled: Bool[Array, ""] | bool = True,
 ) -> LLRMemory:
     """Replace the outputs of the neighbours ``idx`` (0/1 ``weight``) of a sample about to be
@@ -364,16 +393,17 @@ def refit_neighbours(
     localbeta``). Where that code's query is "robust" (``extrapolate`` False and q outside the
     neighbours' bounding box) its only neighbour is the nearest sample and its output is kept, so
     nothing changes. Empty slots and ``enabled`` False change nothing."""
-    dx, y = offsets(mem.x[:, idx], q, periodic), mem.y[:, idx]
+    dx, y = offsets(mem.x[:, idx], q, spec.periodic), mem.y[:, idx]
     beta = fit(dx, y, weight, ridge)
     fitted = beta[:, :-1] @ dx + beta[:, -1:]
     keep = (weight > 0) & jnp.asarray(enabled)
-    if not extrapolate:
+    if not spec.extrapolate:
         keep = keep & inside_box(dx, weight)
     return mem._replace(y=mem.y.at[:, idx].set(jnp.where(keep[None, :], fitted, y)))
 
 
 def update_redundancy(
+    spec: LLRSpec,
     mem: LLRMemory,
     q: Float[Array, " n"],
     y_new: Float[Array, " m"],
@@ -381,10 +411,6 @@ def update_redundancy(
     weight: Float[Array, " K"],
     w: Float[Array, " n"],
     ridge: Float[Array, ""],
-    periodic: Sequence[bool],
-    rule: str,
-    extrapolate: bool = True,
-    metric: str = "euclidean",
     enabled: Bool[Array, ""] | bool = True,
 ):
     """The redundancy measures of [6]'s ``LocLinReg::insert`` for a sample (q | y_new) about to be
@@ -398,8 +424,8 @@ def update_redundancy(
     the query is "robust" (``extrapolate`` False, q outside the neighbours' bounding box) that
     code's only neighbour is the nearest sample, with n = its distance for either measure, and the
     prediction is its output. Returns (memory with the neighbours' measures, the new measure)."""
-    k = idx.shape[0]
-    dx, y = offsets(mem.x[:, idx], q, periodic), mem.y[:, idx]
+    k, rule, metric = idx.shape[0], spec.replace, spec.metric
+    dx, y = offsets(mem.x[:, idx], q, spec.periodic), mem.y[:, idx]
     dist = offset_distance(dx, w, metric)
     valid = weight > 0
     beta = fit(dx, y, weight, ridge)
@@ -411,7 +437,7 @@ def update_redundancy(
         n_i = dist
     else:
         raise ValueError(f"{rule!r} is not one of {', '.join(REDUNDANCY_RULES)}")
-    if not extrapolate:
+    if not spec.extrapolate:
         outside = ~inside_box(dx, weight) & jnp.any(valid)  # (an empty memory: no nearest)
         first = nearest_of(dx, weight, w, metric)
         valid = jnp.where(outside, valid & (jnp.arange(k) == first), valid)
@@ -430,6 +456,7 @@ def update_redundancy(
 
 
 def admit(
+    spec: LLRSpec,
     mem: LLRMemory,
     x: Float[Array, " n"],
     y: Float[Array, " m"],
@@ -437,72 +464,43 @@ def admit(
     weight: Float[Array, " K"],
     w: Float[Array, " n"],
     ridge: Float[Array, ""],
-    periodic: Sequence[bool],
-    rule: str,
     u: Float[Array, ""] | float = 0.0,
     enabled: Bool[Array, ""] | bool = True,
-    *,
-    refit: bool = False,
-    extrapolate: bool = True,
-    metric: str = "euclidean",
 ):
-    """[6]'s ``LocLinReg::insert`` up to the write of (x | y), given the K neighbours of x
-    (``idx``, ``weight``): the neighbours' redundancy measures (``REDUNDANCY_RULES``) and, with
-    ``refit``, their outputs (``refit_neighbours``), both from the memory as it was; then the slot
-    (``insert_slot``). Returns (memory, slot, the new sample's measure or None) for ``write``."""
+    """Where (x | y) goes, as [6]'s ``LocLinReg::insert`` up to the write: given the K neighbours
+    of x (``idx``, ``weight``), first the neighbours' redundancy measures (``REDUNDANCY_RULES``)
+    and, with ``spec.refit``, their outputs (``refit_neighbours``), both from the memory as it
+    was, where the spec asks for them (``spec.prepares``); then the slot (``insert_slot``).
+    Returns (memory, slot, the new sample's measure or None) for ``write``. The one insertion
+    path of every memory learner: the process model, the LLR critic and the MLAC actor."""
     new_measure, out = None, mem
-    if rule in REDUNDANCY_RULES:
-        measured, new_measure = update_redundancy(
-            mem, x, y, idx, weight, w, ridge, periodic, rule, extrapolate, metric, enabled
-        )
+    if spec.redundancy:
+        measured, new_measure = update_redundancy(spec, mem, x, y, idx, weight, w, ridge, enabled)
         out = out._replace(measure=measured.measure)
-    if refit:
-        refitted = refit_neighbours(mem, x, idx, weight, ridge, periodic, extrapolate, enabled)
-        out = out._replace(y=refitted.y)
-    slot = insert_slot(out, x, w, periodic, rule, jnp.asarray(u, x.dtype), metric)
-    return out, slot, new_measure
+    if spec.refit:
+        out = out._replace(y=refit_neighbours(spec, mem, x, idx, weight, ridge, enabled).y)
+    return out, insert_slot(spec, out, x, w, u), new_measure
 
 
 def insert(
+    spec: LLRSpec,
     mem: LLRMemory,
     x: Float[Array, " n"],
     y: Float[Array, " m"],
     w: Float[Array, " n"],
-    periodic: Sequence[bool],
-    rule: str,
     u: Float[Array, ""] | float = 0.0,
     enabled: Bool[Array, ""] | bool = True,
-    *,
-    k: int | None = None,
     ridge: Float[Array, ""] | float | None = None,
-    refit: bool = False,
-    extrapolate: bool = True,
-    metric: str = "euclidean",
 ) -> LLRMemory:
     """Store (x | y) in the slot ``insert_slot`` picks; ``enabled`` False leaves the memory
-    unchanged (masked steps). ``u`` is a uniform draw in [0, 1) for the ``random`` rule. With
-    ``refit`` or a redundancy rule, the K nearest samples of x (``k``, fitted with ``ridge``) are
-    updated first as in [6]'s code (``admit``)."""
-    if refit or rule in REDUNDANCY_RULES:
-        if k is None or ridge is None:
-            raise ValueError("refit and the redundancy rules need the neighbours k and the ridge")
-        idx, weight = nearest(mem, x, w, k, periodic, metric)
-        mem, slot, measure = admit(
-            mem,
-            x,
-            y,
-            idx,
-            weight,
-            w,
-            jnp.asarray(ridge, x.dtype),
-            periodic,
-            rule,
-            u,
-            enabled,
-            refit=refit,
-            extrapolate=extrapolate,
-            metric=metric,
-        )
+    unchanged (masked steps). ``u`` is a uniform draw in [0, 1) for the ``random`` rule. Where
+    ``spec.prepares``, the K nearest samples of x (fitted with ``ridge``) are updated first, as
+    in [6]'s code (``admit``)."""
+    if spec.prepares:
+        if ridge is None:
+            raise ValueError("refit and the redundancy rules need the ridge of the neighbours' fit")
+        idx, weight = nearest(spec, mem, x, w)
+        ridge = jnp.asarray(ridge, x.dtype)
+        mem, slot, measure = admit(spec, mem, x, y, idx, weight, w, ridge, u, enabled)
         return write(mem, slot, x, y, enabled, measure)
-    slot = insert_slot(mem, x, w, periodic, rule, jnp.asarray(u, x.dtype), metric)
-    return write(mem, slot, x, y, enabled)
+    return write(mem, insert_slot(spec, mem, x, w, u), x, y, enabled)
