@@ -35,8 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgbp_jax import experiment
-from vgbp_jax.config import NONNEGATIVE, POSITIVE, ConfigError, Setting
 from vgbp_jax.envs.gymnax import INSTALL
+from vgbp_jax.schema import NONNEGATIVE, POSITIVE, ConfigError, Setting, settings_of
+from vgbp_jax.settings import Experiment
 
 try:
     import gymnax
@@ -88,22 +89,23 @@ def _kind(value: Any) -> str:
     return {bool: "bool", int: "int", float: "float"}[type(value)]
 
 
-def schema(algorithm: str, env_name: str = "pendulum") -> dict[str, Setting]:
+def schema(algorithm: str, env_name: str = Experiment.env_name) -> dict[str, Setting]:
     """Every key a rejax experiment may set, with defaults (``config.validate`` checks them)."""
     cls = getattr(rejax, ALGORITHMS[algorithm])
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    top = settings_of(Experiment)  # the engine's top-level keys, with the same defaults
     s = {
-        "experiment": Setting("str", "experiment", static=True),
+        "experiment": top["experiment"],
         "algorithm": Setting("str", algorithm, static=True, choices=tuple(ALGORITHMS)),
-        "seeds": Setting("int", 20, static=True, lo=1, hi=1_000_000),
-        "seed": Setting("int", 0, static=True, lo=0, hi=2**31 - 1, doc="first seed index"),
-        "trials": Setting("int", 200, static=True, lo=1, hi=1_000_000),
-        "devices": Setting("int", 1, static=True, lo=0, hi=1, doc="one device (0: the default)"),
-        "micro_batch": Setting(
-            "int", 10, static=True, lo=1, hi=100_000, doc="runs computed together (padded)"
+        "seeds": top["seeds"],
+        "seed": top["seed"],
+        "trials": top["trials"],
+        "devices": dataclasses.replace(top["devices"], hi=1, doc="one device (0: the default)"),
+        "micro_batch": dataclasses.replace(
+            top["micro_batch"], lo=1, hi=100_000, doc="runs computed together (padded)"
         ),
-        "gamma": Setting("float", 0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor"),
-        "env.name": Setting("str", "pendulum", static=True, choices=ENV_NAMES),
+        "gamma": top["gamma"],
+        "env.name": dataclasses.replace(top["env.name"], choices=ENV_NAMES),
         f"rejax.{HIDDEN}": Setting("int[]", DEFAULT_HIDDEN, static=True, lo=1, hi=65_536),
     }
     for name, bounds in TUNABLE.items():
