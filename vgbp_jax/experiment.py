@@ -142,7 +142,7 @@ def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
     the same after every trial, for every seed and as the rejax baselines'), and returns their
     mean."""
     learn = make_trial(env, agent, static["env.steps"])
-    test = static.get("greedy_test", False)
+    test = static["greedy_test"]
     rollout = make_rollout(env, agent, static["env.steps"]) if test else None
     starts = getattr(env, "test_starts", 1)
 
@@ -273,7 +273,7 @@ def build(
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
     trials = static["trials"]
-    micro = static.get("micro_batch", 0)
+    micro = static["micro_batch"]
     trial = jax.vmap(with_greedy_test(env, agent, static), in_axes=(0, 0, None, 0))
 
     def begin(seeds, hp):
@@ -399,7 +399,7 @@ def evaluate(
         return pol, s, a, r
 
     def fn(state, hp):
-        return in_micro_batches(evaluate_batch, prog.static.get("micro_batch", 0), state, hp)
+        return in_micro_batches(evaluate_batch, prog.static["micro_batch"], state, hp)
 
     # In the run's micro-batches and split over its devices like the run itself (the policy maps
     # are 3,721 k-NN queries a run), so a seed's evaluation does not depend on what runs beside it
@@ -453,7 +453,7 @@ def _devices(cfg: dict[str, Any]) -> int:
         raise config.ConfigError(
             f"devices: {want} requested but only {available_devices()} available"
         )
-    micro = cfg.get("micro_batch", 0)
+    micro = cfg["micro_batch"]
     if not cfg["devices"]:  # auto: no more devices than there are micro-batches
         want = max(1, min(want, -(-cfg["seeds"] // (micro or 1))))
     limit = config.lapack_batch_limit(cfg)
@@ -486,12 +486,12 @@ def check_memory(cfg: dict[str, Any], devices: int) -> None:
     """Refuse a run whose smallest call cannot fit in the machine: every device computes at least
     one micro-batch (padded: 2 seeds with micro_batch = 1000000 are a million runs), whatever the
     memory budget (which only cuts larger batches into chunks of such units)."""
-    unit = devices * max(cfg.get("micro_batch", 0), 1)
+    unit = devices * max(cfg["micro_batch"], 1)
     itemsize = np.dtype(jnp.result_type(float)).itemsize
     need = unit * MEMORY_FACTOR * state_floats_at_least(cfg) * itemsize
     if need > physical_memory():
         raise config.ConfigError(
-            f"micro_batch={cfg.get('micro_batch', 0)} on {devices} device(s): {unit} runs at once "
+            f"micro_batch={cfg['micro_batch']} on {devices} device(s): {unit} runs at once "
             f"need at least {need / 2**30:.1f} GB, more than this machine's "
             f"{physical_memory() / 2**30:.1f} GB; lower micro_batch or the memories"
         )
@@ -568,7 +568,7 @@ def _shares(prog: Program, args: Any, n: int, total: int | None = None) -> list:
     chosen devices)."""
     devices = max(len(prog.devices), 1)
     total = max(n, total or 0)
-    total += (-total) % (devices * max(prog.static.get("micro_batch", 0), 1))
+    total += (-total) % (devices * max(prog.static["micro_batch"], 1))
     if total > n:
         args = jax.tree.map(
             lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], total - n, axis=0)]), args
@@ -761,7 +761,7 @@ def plan(
     prog = build(static, report if on_trial is not None else None, devices)
     # A chunk is whole micro-batches on every device, at least one each; so no more seeds than
     # one such unit (the paper's 20 on two cores) need no estimate, which traces the agent (0.14 s).
-    unit = devices * max(static.get("micro_batch", 0), 1)
+    unit = devices * max(static["micro_batch"], 1)
     size = len(seeds)
     if size > unit:
         most = max(unit, chunk_runs(prog, cfg, memory_gb) // unit * unit)

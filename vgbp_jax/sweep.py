@@ -236,7 +236,7 @@ class Group:
         """Runs computed together on a device, where the numbers depend on it (no micro-batch):
         then a chunk may be reused only by a layout with the same number; None where they
         do not (with micro-batches a run's numbers are bitwise the same in any chunk)."""
-        if self.points[0].cfg.get("micro_batch", 0):
+        if self.points[0].cfg["micro_batch"]:
             return None
         return self.size // self.devices
 
@@ -392,7 +392,7 @@ def layout(
         devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
         prog = experiment.build(static, on_trial, devices)
         size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
-        micro = pts[0].cfg.get("micro_batch", 0)
+        micro = pts[0].cfg["micro_batch"]
         if shared and micro:
             size = min(size, SHARED_MICRO_BATCHES * micro * devices)
         size += (-size) % devices
@@ -584,7 +584,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
             steps=steps,
             passive_return=passive[p.index],
             terminated=res.terminated[p.index],
-            greedy_returns=res.greedy[p.index] if p.cfg.get("greedy_test") else None,
+            greedy_returns=res.greedy[p.index] if p.cfg["greedy_test"] else None,
         )
         summary["run_seconds_note"] = "its program's run time shared evenly over its points"
         summary["provenance"]["point"] = p.index

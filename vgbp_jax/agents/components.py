@@ -45,12 +45,12 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
     s_{k+1} - s_k (wrapped) at the query point, and nothing is stored. With it, VGBP-LSTD's
     20-seed pendulum run learned no faster (README): what limits its learning speed is the
     critic, not the model."""
-    if static.get("model.kind", "llr") == "exact":
+    if static["model.kind"] == "exact":
         return exact_model(env)
     d, n_a = env.state_dim, env.action_dim
     n_mem, k_nn, rule = static["model.memory"], static["model.neighbours"], static["model.replace"]
-    metric = static.get("model.metric", "euclidean")
-    refit = static.get("model.refit", False)
+    metric = static["model.metric"]
+    refit = static["model.refit"]
     state_periodic = jnp.asarray(env.periodic())
     periodic = env.periodic() + (False,) * n_a  # the action is not an angle
 
@@ -181,8 +181,8 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
     counts = static["critic.rbf.counts"]
     p = math.prod(counts)
     solver = static["critic.solver"]
-    terminal_init = static.get("critic.terminal_init", False)
-    per_step = static.get("critic.timing", "trial") == "step"
+    terminal_init = static["critic.terminal_init"]
+    per_step = static["critic.timing"] == "step"
 
     def grid(hp):
         c = hp["critic"]["rbf"]
@@ -296,14 +296,14 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     rule, schedule = static["critic.replace"], static["critic.schedule"]
     sched_steps = static["critic.schedule_steps"]
     periodic = env.periodic()
-    per_trial = static.get("critic.timing", "step") == "trial"
-    extrapolate = static.get("critic.extrapolate", True)
-    robust_nearest = static.get("critic.robust_nearest", False)
-    metric = static.get("critic.metric", "euclidean")
-    refit = static.get("critic.refit", False)
+    per_trial = static["critic.timing"] == "trial"
+    extrapolate = static["critic.extrapolate"]
+    robust_nearest = static["critic.robust_nearest"]
+    metric = static["critic.metric"]
+    refit = static["critic.refit"]
     # "target": the visit stores V(s_k) + delta; "eligible": it stores V(s_k) as one more
     # eligible sample, so this step's update moves it to V(s_k) + alpha delta ([6]'s code)
-    eligible_insert = static.get("critic.insert", "target") == "eligible"
+    eligible_insert = static["critic.insert"] == "eligible"
     # [6]'s insertion steps (llr.admit): before the TD update, from the memory as it was
     prepare = refit or rule in llr.REDUNDANCY_RULES
 
@@ -405,17 +405,10 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     return Critic(init, at, gradient, observe, end_of_trial, value, values_near)
 
 
-CRITICS = {
-    "vgbp-lstd": lstd_critic,
-    "vgbp-llr": llr_critic,
-    "mlac": llr_critic,
-    "mlac-lstd": lstd_critic,
-    "vgbp-plan": lstd_critic,
-}
-
-
 def make_critic(static: dict[str, Any], env) -> Critic:
-    return CRITICS[static["algorithm"]](static, env)
+    """The critic of the algorithm's registered critic component (agents.ALGORITHMS): the LSTD
+    critic's keys include ``critic.solver``, the LLR critic's do not."""
+    return lstd_critic(static, env) if "critic.solver" in static else llr_critic(static, env)
 
 
 __all__ = ["Critic", "ProcessModel", "llr_critic", "lstd_critic", "make_critic", "process_model"]

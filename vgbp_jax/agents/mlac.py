@@ -67,8 +67,8 @@ def make(static: dict[str, Any], env) -> Agent:
     gradient_at = static["actor.gradient_at"]
     reward_term, store = static["actor.reward_term"], static["actor.store"]
     extrapolate = static["actor.extrapolate"]
-    robust_nearest = static.get("actor.robust_nearest", False)
-    metric, refit = static.get("actor.metric", "euclidean"), static.get("actor.refit", False)
+    robust_nearest = static["actor.robust_nearest"]
+    metric, refit = static["actor.metric"], static["actor.refit"]
     prepare = refit or rule in llr.REDUNDANCY_RULES  # [6]'s insertion steps (llr.admit)
     periodic = env.periodic()
     critic, model = make_critic(static, env), process_model(static, env)

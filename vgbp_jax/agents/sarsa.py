@@ -59,7 +59,7 @@ def make(static: dict[str, Any], env) -> Agent:
     p = math.prod(counts)
     actions = jnp.asarray(static["actions"])
     n_actions = len(static["actions"])
-    replacing = static.get("critic.trace", "accumulating") == "replacing"
+    replacing = static["critic.trace"] == "replacing"
 
     def grid(hp):
         c = hp["critic"]["rbf"]

@@ -68,9 +68,9 @@ def make(static: dict[str, Any], env) -> Agent:
     n_a = env.action_dim
     query_action = static["model.query_action"]
     critic, model = make_critic(static, env), process_model(static, env)
-    selection = static.get("action.selection", "linearised")
-    discrete = tuple(static.get("action.set", ()))
-    points = static.get("action.grid_points", 61)
+    selection = static["action.selection"]
+    discrete = tuple(static["action.set"])
+    points = static["action.grid_points"]
 
     def init(key, hp):
         del key
