@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
 import math
 import tomllib
 from pathlib import Path
@@ -34,7 +35,7 @@ from vgbp_jax.schema import (  # noqa: F401 (ConfigError, Setting and the bounds
 )
 from vgbp_jax.settings import Experiment, env_settings
 
-ALGORITHMS = tuple(agents.ALGORITHMS)  # the engine's: each with its components, agents.ALGORITHMS
+ALGORITHMS = tuple(agents.ALGORITHMS)  # the engine's names; their components: agents.ALGORITHMS
 BASELINES = ("rejax-sac", "rejax-td3", "rejax-ppo")  # rejax's deep-RL methods: vgbp_jax.deeprl
 TOP = Experiment()  # the top-level defaults
 
@@ -43,9 +44,9 @@ def schema(env_name: str = TOP.env_name, algorithm: str = TOP.algorithm) -> dict
     """Every key an experiment of ``algorithm`` on ``env_name`` may set, with defaults: the top
     level's, the algorithm's components' (agents.ALGORITHMS) and the environment's."""
     if algorithm not in agents.ALGORITHMS:
-        raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+        raise ConfigError(f"algorithm: {algorithm!r} is not one of {', '.join(agents.ALGORITHMS)}")
     s = settings_of(Experiment)
-    s["algorithm"] = dataclasses.replace(s["algorithm"], choices=ALGORITHMS)
+    s["algorithm"] = dataclasses.replace(s["algorithm"], choices=tuple(agents.ALGORITHMS))
     for component in agents.ALGORITHMS[algorithm].components:
         s.update(settings_of(component))
     s.update(env_settings(env_name))
@@ -120,13 +121,13 @@ def validate(flat: dict[str, Any]) -> dict[str, Any]:
         raise ConfigError(f"env.name: {env_name!r} is not one of {', '.join(ENVS)}")
     _check_extra(env_name)
     algorithm = flat.get("algorithm", TOP.algorithm)
-    if algorithm not in ALGORITHMS:
-        known = ", ".join(ALGORITHMS + BASELINES)
+    if algorithm not in agents.ALGORITHMS:
+        known = ", ".join((*agents.ALGORITHMS, *BASELINES))
         raise ConfigError(f"algorithm: {algorithm!r} is not one of {known}")
     sch = schema(env_name, algorithm)
     for key in flat:
         if key not in sch:
-            if any(key in schema(env_name, other) for other in ALGORITHMS):
+            if any(key in schema(env_name, other) for other in agents.ALGORITHMS):
                 raise ConfigError(f"{key}: not a setting of algorithm {algorithm}")
             raise unknown_key(key, sch)
     cfg = filled(flat, sch)
@@ -361,3 +362,52 @@ def env_params(cfg: dict[str, Any], dtype=None):
         v = cfg[f"env.{f.name}"]
         fields[f.name] = v if f.metadata.get("static") else np.asarray(v, dtype)
     return env_cls.params_type(**fields)
+
+
+# --- the reference tables of docs/configuration.md -------------------------------------------
+
+
+def settings_tables() -> str:
+    """Markdown tables of every key, one per component (with the algorithms that have it) and
+    per environment: default (TOML syntax, as ``--set`` takes it), allowed values, static or
+    traced, meaning. docs/configuration.md holds this text (a test compares)."""
+    users: dict[type, list[str]] = {}
+    for name, algorithm in agents.ALGORITHMS.items():
+        for component in algorithm.components:
+            users.setdefault(component, []).append(name)
+    top = {key: s for key, s in schema().items() if key in settings_of(Experiment)}
+    parts = [_table(f"`Experiment`: {_summary(Experiment)} Every algorithm.", top)]
+    for component, names in users.items():
+        title = f"`{component.__name__}`: {_summary(component)} {', '.join(names)}."
+        parts.append(_table(title, settings_of(component)))
+    for name, env in ENVS.items():
+        title = f"`env.*` of {name}: the fields of `{env.params_type.__name__}`."
+        parts.append(_table(title, env_settings(name)))
+    return "\n\n".join(parts) + "\n"
+
+
+def _summary(component: type) -> str:
+    """The first paragraph of a component's docstring, on one line."""
+    return " ".join(inspect.cleandoc(component.__doc__).split("\n\n")[0].split())
+
+
+def _table(title: str, sch: dict[str, Setting]) -> str:
+    rows = [title, "", "| key | default | values | static | meaning |", "|---|---|---|---|---|"]
+    for key, s in sch.items():
+        if s.choices is not None:
+            values = ", ".join(map(str, s.choices))
+        elif s.kind.rstrip("[]") in ("float", "int") and (s.lo, s.hi) != (None, None):
+            values = s.interval()
+        else:
+            values = ""
+        static = "static" if s.static else ""
+        rows.append(f"| `{key}` | `{_toml(s.default)}` | {values} | {static} | {s.doc} |")
+    return "\n".join(rows)
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(map(_toml, value)) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return f'"{value}"' if isinstance(value, str) else repr(value)

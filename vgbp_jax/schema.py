@@ -54,11 +54,15 @@ class Setting:
         return value
 
     def range(self) -> str:
+        return f"expected a value in {self.interval()}"
+
+    def interval(self) -> str:
+        """The allowed values of a number as an interval: ``(0, 2]``."""
         left = "(" if self.lo_open or self.lo is None else "["
         right = ")" if self.hi_open or self.hi is None else "]"
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
         hi = "inf" if self.hi is None else f"{self.hi:g}"
-        return f"expected a value in {left}{lo}, {hi}{right}"
+        return f"{left}{lo}, {hi}{right}"
 
 
 def coerce(key: str, kind: str, value: Any) -> Any:

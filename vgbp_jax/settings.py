@@ -21,8 +21,6 @@ from vgbp_jax.approx.lstd import SOLVERS
 from vgbp_jax.envs import REGISTRY as ENVS
 from vgbp_jax.schema import NONNEGATIVE, POSITIVE, Setting, group, inline, setting
 
-frozen = dataclasses.dataclass(frozen=True)
-
 
 def trace_decay(default: float):
     return setting(default, lo=0.0, hi=1.0, doc="trace decay", key="lambda")
@@ -40,7 +38,7 @@ def robust_nearest_switch():  # with extrapolate false: a query outside its neig
     return setting(False, static=True, doc="a query outside its neighbours updates its nearest")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class Experiment:
     """The top-level keys: what runs, how often, on which system."""
 
@@ -50,7 +48,7 @@ class Experiment:
     algorithm: str = setting("vgbp-lstd", static=True, doc="the algorithm")
     seeds: int = setting(20, static=True, lo=1, hi=1_000_000, doc="number of seeds")
     seed: int = setting(0, static=True, lo=0, hi=2**31 - 1, doc="first seed index")
-    trials: int = setting(200, static=True, lo=1, hi=1_000_000)
+    trials: int = setting(200, static=True, lo=1, hi=1_000_000, doc="trials per run")
     devices: int = setting(1, static=True, lo=0, hi=4096, doc="devices sharing the seeds (0: all)")
     micro_batch: int = setting(
         10,
@@ -65,10 +63,12 @@ class Experiment:
         doc="after every trial, a trial of the greedy policy (no exploration, no learning)",
     )
     gamma: float = setting(0.97, lo=0.0, hi=1.0, hi_open=True, doc="discount factor")
-    env_name: str = setting("pendulum", static=True, choices=tuple(ENVS), key="env.name")
+    env_name: str = setting(
+        "pendulum", static=True, choices=tuple(ENVS), key="env.name", doc="the system"
+    )
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class Rate:
     """The learning rate of one learner, an optax schedule (agents/rates.py): constant
     ``alpha``, or a polynomial decay from ``alpha`` to ``alpha * schedule_end`` over
@@ -86,16 +86,18 @@ class Rate:
     schedule_power: float = setting(1.0, **POSITIVE, doc="decay exponent")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class RBF:
     """A normalised RBF grid, eqs. (23)-(25): 20 x 20 over [-pi, pi] x [-25, 25] (Section VI-A)."""
 
-    counts: tuple[int, ...] = setting((20, 20), static=True, lo=1, hi=10_000)
-    low: tuple[float, ...] = setting((-math.pi, -25.0))
-    high: tuple[float, ...] = setting((math.pi, 25.0))
+    counts: tuple[int, ...] = setting(
+        (20, 20), static=True, lo=1, hi=10_000, doc="RBFs per dimension"
+    )
+    low: tuple[float, ...] = setting((-math.pi, -25.0), doc="lower corner of the grid")
+    high: tuple[float, ...] = setting((math.pi, 25.0), doc="upper corner of the grid")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class LLRMemory:
     """A fixed-size LLR memory, eqs. (20)-(22): N, K, diag(W), ridge and replacement rule (the
     defaults are the process model's, Table II)."""
@@ -105,11 +107,16 @@ class LLRMemory:
     scaling: tuple[float, ...] = setting((1.0, 0.1, 1.0), **NONNEGATIVE, doc="diag(W)")
     # Not below 1e-8: a smaller ridge is lost in float32 against the offset variance (slopes
     # of 1e7 for collinear neighbours at 1e-9, 1.2 at 1e-8; measured)
-    ridge: float = setting(1e-6, lo=1e-8, hi=1e3)
-    replace: str = setting("fifo", static=True, choices=REPLACEMENT_RULES + REDUNDANCY_RULES)
+    ridge: float = setting(1e-6, lo=1e-8, hi=1e3, doc="ridge of the local least-squares fit")
+    replace: str = setting(
+        "fifo",
+        static=True,
+        choices=REPLACEMENT_RULES + REDUNDANCY_RULES,
+        doc="which sample a full memory drops",
+    )
     # Two details of the LLR of [6]'s code (approx/llr.py): its L1 neighbour distance, and the
     # new sample's neighbours refitted to the local model when it is inserted
-    metric: str = setting("euclidean", static=True, choices=METRICS)
+    metric: str = setting("euclidean", static=True, choices=METRICS, doc="neighbour distance")
     refit: bool = setting(False, static=True, doc="see llr.refit_neighbours")
 
 
@@ -119,17 +126,22 @@ def model_kind():
     return setting("llr", static=True, choices=("llr", "exact"), doc="learned (LLR) or exact model")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class Model:
     """The LLR process model of VGBP and MLAC, eq. (32); Table II."""
 
     prefix: ClassVar[str] = "model"
     llr: LLRMemory = inline(LLRMemory())
-    query_action: str = setting("zero", static=True, choices=("zero", "previous"))
+    query_action: str = setting(
+        "zero",
+        static=True,
+        choices=("zero", "previous"),
+        doc="beta^P_a queried at a = 0, or at the previous action",
+    )
     kind: str = model_kind()
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class PlanModel:
     """The process model of ``vgbp-plan``: ``Model`` without ``query_action`` (the planner
     queries the model at the actions it plans)."""
@@ -139,7 +151,7 @@ class PlanModel:
     kind: str = model_kind()
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class GaussianExploration:
     """Eq. (31) and Section VI-A.2: epsilon ~ N(0, sigma^2) once every three steps."""
 
@@ -148,7 +160,7 @@ class GaussianExploration:
     every: int = setting(3, lo=1, hi=1_000_000, doc="explore once every n steps")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class VGBPAction:
     """How VGBP maximises eq. (26) (agents/vgbp.py), and over which actions."""
 
@@ -159,10 +171,10 @@ class VGBPAction:
     set_: tuple[float, ...] = setting(
         (), static=True, doc="a discrete action set ([]: [-a, a])", key="set"
     )
-    grid_points: int = setting(61, static=True, lo=2, hi=10_000)
+    grid_points: int = setting(61, static=True, lo=2, hi=10_000, doc="grid per action dimension")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class LSTDCritic:
     """The RBF critic with LSTD(lambda), eqs. (23)-(25), (36)-(39)."""
 
@@ -172,7 +184,12 @@ class LSTDCritic:
     # accuracy as a0 shrinks (a value off by 28% at 1e-4, 21% at 1e-3 in a degenerate trial;
     # singular below 1e-7; measured)
     a0: float = setting(0.5, lo=0.01, hi=1e6, doc="A_0 = a0 I")
-    solver: str = setting("woodbury", static=True, choices=SOLVERS)
+    solver: str = setting(
+        "woodbury",
+        static=True,
+        choices=SOLVERS,
+        doc="rank-one updates of A^-1, or A factorised every trial",
+    )
     terminal_init: bool = setting(
         False, static=True, doc="start with a low value at known terminal states"
     )
@@ -185,7 +202,7 @@ class LSTDCritic:
     rbf: RBF = group(RBF())
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class LLRCritic:
     """The LLR critic of VGBP-LLR and MLAC (Section III-B, eqs. (15)-(17); Table II)."""
 
@@ -204,7 +221,7 @@ class LLRCritic:
     )
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class MLACActor:
     """MLAC's LLR actor (Section III-B, eq. (19); Table II)."""
 
@@ -213,16 +230,34 @@ class MLACActor:
     llr: LLRMemory = inline(
         LLRMemory(memory=2000, neighbours=9, scaling=(1.0, 0.1), ridge=1e-6, replace="nearest")
     )
-    gradient_at: str = setting("observed", static=True, choices=("observed", "predicted"))
+    gradient_at: str = setting(
+        "observed",
+        static=True,
+        choices=("observed", "predicted"),
+        doc="dV/ds at the observed next state, or the predicted",
+    )
     # Three details of the MLAC code of [6] that eq. (19) leaves out (agents/mlac.py):
-    reward_term: bool = setting(False, static=True)
-    saturation_margin: float = setting(1.0, lo=0.0, hi=1.0, lo_open=True)
-    store: str = setting("policy", static=True, choices=("policy", "applied"))
+    reward_term: bool = setting(
+        False, static=True, doc="add dr/da to the actor's gradient, as [6]'s code"
+    )
+    saturation_margin: float = setting(
+        1.0,
+        lo=0.0,
+        hi=1.0,
+        lo_open=True,
+        doc="beta^P_a = 0 beyond this fraction of a_max (1: never)",
+    )
+    store: str = setting(
+        "policy",
+        static=True,
+        choices=("policy", "applied"),
+        doc="a visit moves pi(s_k), or the applied action",
+    )
     extrapolate: bool = extrapolate_switch()
     robust_nearest: bool = robust_nearest_switch()  # as critic.robust_nearest
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class Planner:
     """The H-step planner of ``vgbp-plan`` (agents/plan.py, agents/ilqr.py; not in the paper)."""
 
@@ -242,18 +277,23 @@ class Planner:
     )
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class SarsaCritic:
     """Sarsa(lambda)'s RBF Q-function, Section III-A and VI-A.3, eqs. (10)-(14)."""
 
     prefix: ClassVar[str] = "critic"
     lambda_: float = trace_decay(0.85)
-    trace: str = setting("accumulating", static=True, choices=("accumulating", "replacing"))
+    trace: str = setting(
+        "accumulating",
+        static=True,
+        choices=("accumulating", "replacing"),
+        doc="eq. (13), or e = max(gamma lambda e, dQ/dtheta)",
+    )
     rate: Rate = inline(Rate(alpha=0.5))
     rbf: RBF = group(RBF())
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class DiscreteActions:
     """Sarsa's action set."""
 
@@ -261,7 +301,7 @@ class DiscreteActions:
     actions: tuple[float, ...] = setting((-3.0, 0.0, 3.0), static=True, doc="the action set")
 
 
-@frozen
+@dataclasses.dataclass(frozen=True)
 class EpsilonGreedy:
     """Sarsa's exploration, eq. (43)."""
 
