@@ -2,9 +2,11 @@
 
 An experiment is a TOML file (``sweeps/NAME.toml``). Its keys are dotted paths into the file:
 ``gamma`` is top level, ``critic.lambda`` is the key ``lambda`` of the table ``[critic]``. Every key
-is declared here with its type, range and whether it is *static*. Static settings change array
-shapes or the program itself (numbers of RBFs, memory size N, neighbours K, the algorithm) and
-select a compiled program; all the others are traced arrays, so a sweep over them is a vmap axis.
+is a field of a settings dataclass (vgbp_jax/settings.py: its default, type, range and whether it
+is *static*); an algorithm's components are its entry in ``agents.ALGORITHMS``, and ``schema``
+joins them into the flat dotted keys this module checks. Static settings change array shapes or
+the program itself (numbers of RBFs, memory size N, neighbours K, the algorithm) and select a
+compiled program; all the others are traced arrays, so a sweep over them is a vmap axis.
 """
 
 from __future__ import annotations

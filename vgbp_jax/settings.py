@@ -22,6 +22,9 @@ from vgbp_jax.envs import REGISTRY as ENVS
 from vgbp_jax.schema import NONNEGATIVE, POSITIVE, Setting, group, inline, setting
 
 
+# Declarations that several components share, each taking that component's default
+
+
 def trace_decay(default: float):
     return setting(default, lo=0.0, hi=1.0, doc="trace decay", key="lambda")
 
