@@ -21,7 +21,6 @@ from vgbp_jax.approx.lstd import SOLVERS
 from vgbp_jax.envs import REGISTRY as ENVS
 from vgbp_jax.schema import NONNEGATIVE, POSITIVE, Setting, group, inline, setting
 
-
 # Declarations that several components share, each taking that component's default
 
 
