@@ -66,7 +66,7 @@ def process_model(static: dict[str, Any], env) -> ProcessModel:
     s_{k+1} - s_k (wrapped) at the query point, and nothing is stored. With it, VGBP-LSTD's
     20-seed pendulum run learned no faster (README): what limits its learning speed is the
     critic, not the model."""
-    if static.get("model.kind", "llr") == "exact":
+    if static["model.kind"] == "exact":
         return exact_model(env)
     d, n_a = env.state_dim, env.action_dim
     state_periodic = jnp.asarray(env.periodic())
@@ -187,8 +187,8 @@ def lstd_critic(static: dict[str, Any], env) -> Critic:
     counts = static["critic.rbf.counts"]
     p = math.prod(counts)
     solver = static["critic.solver"]
-    terminal_init = static.get("critic.terminal_init", False)
-    per_step = static.get("critic.timing", "trial") == "step"
+    terminal_init = static["critic.terminal_init"]
+    per_step = static["critic.timing"] == "step"
 
     def grid(hp):
         c = hp["critic"]["rbf"]
@@ -300,7 +300,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     d = env.state_dim
     schedule, sched_steps = static["critic.schedule"], static["critic.schedule_steps"]
     periodic = env.periodic()
-    per_trial = static.get("critic.timing", "step") == "trial"
+    per_trial = static["critic.timing"] == "trial"
     spec = memory_spec(
         static,
         "critic",
@@ -311,7 +311,7 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     )
     # "target": the visit stores V(s_k) + delta; "eligible": it stores V(s_k) as one more
     # eligible sample, so this step's update moves it to V(s_k) + alpha delta ([6]'s code)
-    eligible_insert = static.get("critic.insert", "target") == "eligible"
+    eligible_insert = static["critic.insert"] == "eligible"
 
     def tx(hp):
         return rates.transformation(hp["critic"], schedule, sched_steps)
@@ -403,17 +403,10 @@ def llr_critic(static: dict[str, Any], env) -> Critic:
     return Critic(init, visit, gradient, observe, end_of_trial, value, values_near)
 
 
-CRITICS = {
-    "vgbp-lstd": lstd_critic,
-    "vgbp-llr": llr_critic,
-    "mlac": llr_critic,
-    "mlac-lstd": lstd_critic,
-    "vgbp-plan": lstd_critic,
-}
-
-
 def make_critic(static: dict[str, Any], env) -> Critic:
-    return CRITICS[static["algorithm"]](static, env)
+    """The critic of the algorithm's registered critic component (agents.ALGORITHMS): the LSTD
+    critic's keys include ``critic.solver``, the LLR critic's do not."""
+    return lstd_critic(static, env) if "critic.solver" in static else llr_critic(static, env)
 
 
 __all__ = ["Critic", "ProcessModel", "llr_critic", "lstd_critic", "make_critic", "process_model"]
