@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from vgbp_jax import config, experiment, opprofile
+from vgbp_jax import config, opprofile, runner
 
 BASELINE_STEPS = 100  # the straightforward baseline's steps per trial (the pendulum's)
 
@@ -28,8 +28,8 @@ BASELINE_STEPS = 100  # the straightforward baseline's steps per trial (the pend
 def engine(name: str, seeds: int, trials: int, overrides: list[str]):
     sets = dict(config.parse_override(o) for o in overrides)
     cfg = config.load(name, {**sets, "trials": trials, "seeds": seeds, "devices": 1})
-    prog = experiment.build(config.static_settings(cfg), None, 1)
-    args = (np.arange(seeds, dtype=np.uint32), experiment.batch_hp(cfg, seeds))
+    prog = runner.build(config.static_settings(cfg), None, 1)
+    args = (np.arange(seeds, dtype=np.uint32), runner.batch_hp(cfg, seeds))
     return prog.fn.lower(*args).compile(), args, prog.steps
 
 

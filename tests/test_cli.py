@@ -282,11 +282,11 @@ def test_the_writers_heavy_imports_wait_for_the_run(tmp_path):
     when the run was reached."""
     script = f"""
 import sys
-from vgbp_jax import cli, experiment
+from vgbp_jax import cli, runner
 def run_batch(*args, **kwargs):
     print(sorted(m for m in ("xarray", "pandas", "scipy", "matplotlib") if m in sys.modules))
     raise SystemExit(0)
-experiment.run_batch = run_batch
+runner.run_batch = run_batch
 cli.main(["run", "pendulum-vgbp-lstd", "--no-progress", "--out", {str(tmp_path / "out")!r}])
 """
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
@@ -295,9 +295,9 @@ cli.main(["run", "pendulum-vgbp-lstd", "--no-progress", "--out", {str(tmp_path /
 
 
 def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch):
-    from vgbp_jax import experiment
+    from vgbp_jax import runner
 
-    real_run_batch = experiment.run_batch
+    real_run_batch = runner.run_batch
 
     def poisoned(*args, **kwargs):
         res, compiled = real_run_batch(*args, **kwargs)
@@ -305,7 +305,7 @@ def test_a_run_with_nan_returns_exits_1_and_writes_nothing(tmp_path, monkeypatch
         res.returns[1, 2] = np.nan  # seed 1, trial 3
         return res, compiled
 
-    monkeypatch.setattr(experiment, "run_batch", poisoned)
+    monkeypatch.setattr(runner, "run_batch", poisoned)
     out = tmp_path / "run"
     rc, _, err = run_main([*RUN_ARGS, "--out", str(out)])
     assert rc == 1

@@ -23,7 +23,7 @@ import pytest
 import xarray as xr
 from clihelp import vgbp_script
 
-from vgbp_jax import config, executables, experiment
+from vgbp_jax import config, executables, loop, runner
 
 NAME = "pendulum-vgbp-lstd"  # its LSTD update calls LAPACK
 TINY = {"seeds": 2, "trials": 2, "model.memory": 200, "model.neighbours": 10}
@@ -40,9 +40,9 @@ def entries(store) -> list:
 
 
 def counted_run(monkeypatch, cfg, **kwargs):
-    """``experiment.run`` with the program traces and the store's hits counted."""
+    """``runner.run`` with the program traces and the store's hits counted."""
     counts: collections.Counter = collections.Counter()
-    run_keys = experiment.run_keys
+    run_keys = loop.run_keys
 
     def counted_run_keys(seeds):  # called once in every trace of the run program
         counts["traces"] += 1
@@ -52,10 +52,10 @@ def counted_run(monkeypatch, cfg, **kwargs):
         if event == executables.HIT_EVENT:
             counts["hits"] += 1
 
-    monkeypatch.setattr(experiment, "run_keys", counted_run_keys)
+    monkeypatch.setattr(loop, "run_keys", counted_run_keys)
     jax.monitoring.register_event_listener(listener)
     try:
-        res = experiment.run(cfg, **kwargs)
+        res = runner.run(cfg, **kwargs)
     finally:
         jax.monitoring.unregister_event_listener(listener)
     return res, counts
@@ -257,14 +257,14 @@ def test_a_program_that_cannot_be_stored_still_runs(store):
 def test_the_evaluation_is_stored_too(store):
     """The evaluation has no callback: it is kept even for a run with a progress bar."""
     cfg = config.load(NAME, {**TINY, "devices": 1})
-    res = experiment.run(cfg, on_trial=lambda done, total: None)
+    res = runner.run(cfg, on_trial=lambda done, total: None)
     hits = []
     listener = lambda event, **kw: hits.append(event == executables.HIT_EVENT)  # noqa: E731
     jax.monitoring.register_event_listener(listener)
     try:
-        first = experiment.evaluate(res.program, res.final_state, res.hp)
+        first = runner.evaluate(res.program, res.final_state, res.hp)
         assert not any(hits)
-        second = experiment.evaluate(res.program, res.final_state, res.hp)
+        second = runner.evaluate(res.program, res.final_state, res.hp)
     finally:
         jax.monitoring.unregister_event_listener(listener)
     assert sum(hits) == 1
@@ -304,10 +304,10 @@ def test_a_sigterm_inside_a_fallback_is_not_swallowed(store, monkeypatch):
         raise cli.Terminated
 
     cfg = config.load(NAME, {**TINY, "devices": 1})
-    experiment.run(cfg)  # writes the entry
+    runner.run(cfg)  # writes the entry
     monkeypatch.setattr(executables, "read_entry", terminated)
     with pytest.raises(cli.Terminated):
-        experiment.run(cfg)
+        runner.run(cfg)
 
 
 # Private members of JAX objects the package once used (a compiled program's, the unpickler of

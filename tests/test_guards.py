@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from clihelp import run_main, vgbp_script
 
-from vgbp_jax import agents, cli, config, executables, experiment
+from vgbp_jax import agents, cli, config, executables, runner
 
 TINY = ["--seeds", "2", "--trials", "3", "--no-progress"]
 # Sarsa's critic diverges under rewards of 1e33: theta overflows to inf and then NaN while the
@@ -40,12 +40,12 @@ def test_first_nonfinite_names_the_first_bad_part_of_each_run():
     state = {"a": jnp.zeros((3, 2, 2)), "b": jnp.zeros((3, 4)), "count": jnp.zeros(3, jnp.int32)}
     state["a"] = state["a"].at[2, 1, 0].set(jnp.inf)
     state["b"] = state["b"].at[1, 3].set(jnp.nan).at[2, 0].set(jnp.nan)
-    assert experiment.first_nonfinite(state).tolist() == [-1, 1, 0]  # integer leaves skipped
+    assert runner.first_nonfinite(state).tolist() == [-1, 1, 0]  # integer leaves skipped
 
 
 def test_the_parts_are_named_by_their_path_in_the_agent_state():
     cfg = config.load("pendulum-vgbp-lstd", {"devices": 1})
-    parts = experiment.state_parts(cfg)
+    parts = runner.state_parts(cfg)
     assert parts[0] == "critic.matrix" and "model.x" in parts and "last_action" in parts
 
 
@@ -192,15 +192,15 @@ def test_the_lapack_limit_follows_jaxlibs_task_rule():
 
 
 def test_auto_devices_fall_back_to_one_where_several_would_hang():
-    if experiment.available_devices() < 2:
+    if runner.available_devices() < 2:
         pytest.skip("needs two devices")
     auto = {"devices": 0, "micro_batch": 0}
-    assert experiment.resolve_devices(config.load("pendulum-vgbp-lstd", {**auto, "seeds": 50})) == 2
-    assert experiment.resolve_devices(config.load("pendulum-vgbp-lstd", {**auto, "seeds": 51})) == 1
-    assert experiment.resolve_devices(config.load("pendulum-mlac", {**auto, "seeds": 100})) == 2
+    assert runner.resolve_devices(config.load("pendulum-vgbp-lstd", {**auto, "seeds": 50})) == 2
+    assert runner.resolve_devices(config.load("pendulum-vgbp-lstd", {**auto, "seeds": 51})) == 1
+    assert runner.resolve_devices(config.load("pendulum-mlac", {**auto, "seeds": 100})) == 2
     # a sweep passes all of a program's runs: 3 points x 20 seeds at once per device hang too
     sweep_cfg = {**config.load("pendulum-vgbp-lstd", auto), "seeds": 60}
-    assert experiment.resolve_devices(sweep_cfg) == 1
+    assert runner.resolve_devices(sweep_cfg) == 1
 
 
 def test_host_devices_are_at_most_one_per_core(monkeypatch):
@@ -232,7 +232,7 @@ def test_the_found_hang_and_the_largest_batch_allowed_on_two_devices_finish(tmp_
 
 def test_a_sweep_whose_program_would_hang_on_two_devices_is_refused_before_the_folder(tmp_path):
     """Each point alone computes 10 runs at once per device; the program of all three, 30."""
-    if experiment.available_devices() < 2:
+    if runner.available_devices() < 2:
         pytest.skip("needs two devices")
     sweep = tmp_path / "together.toml"
     sweep.write_text(

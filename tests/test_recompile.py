@@ -3,9 +3,9 @@ traced hyperparameters reuse the compiled program.
 
 How traces and compilations are counted, two independent ways that must agree:
 
-* Python counters. ``experiment.build`` looks up the module globals ``run_keys`` (called once at the
-  top of the program function) and ``make_trial`` (whose trial function is the body of the trial
-  scan) when it runs. The test replaces both with wrappers that increment a counter and delegate.
+* Python counters. ``runner.build`` looks up ``loop.run_keys`` (called once at the top of the
+  program function) and ``loop.make_trial`` (whose trial function is the body of the trial scan)
+  when it runs. The test replaces both with wrappers that increment a counter and delegate.
   Python code inside a jitted function runs only while JAX traces it, so the counters are the
   number of traces of the program and of the trial body. The second catches a retrace *inside* one
   program trace too, e.g. ``lax.scan`` tracing its body again because a weakly typed carry was
@@ -30,11 +30,11 @@ import jax
 import numpy as np
 import pytest
 
-from vgbp_jax import config, executables, experiment
+from vgbp_jax import config, executables, loop, runner
 
 NAME = "pendulum-vgbp-lstd"
 TINY = {"seeds": 2, "trials": 2, "model.memory": 200, "model.neighbours": 10}
-PROGRAM = "program"  # the name of the jitted function in experiment.build
+PROGRAM = "program"  # the name of the jitted function in runner.build
 
 # New values for traced hyperparameters, same shapes: none of them may select a new program.
 # Integer-valued TOML numbers for float settings check that the config coerces them to float32.
@@ -56,7 +56,7 @@ def counting(monkeypatch):
     """Yield a Counter of program traces, trial-body traces and JAX's trace/compile events."""
     counts: collections.Counter = collections.Counter()
 
-    run_keys, make_trial = experiment.run_keys, experiment.make_trial
+    run_keys, make_trial = loop.run_keys, loop.make_trial
 
     def counted_run_keys(seeds):
         counts["program traces"] += 1
@@ -78,8 +78,8 @@ def counting(monkeypatch):
         elif event.endswith("/backend_compile_duration") and name == f"jit({PROGRAM})":
             counts["xla compiles"] += 1
 
-    monkeypatch.setattr(experiment, "run_keys", counted_run_keys)
-    monkeypatch.setattr(experiment, "make_trial", counted_make_trial)
+    monkeypatch.setattr(loop, "run_keys", counted_run_keys)
+    monkeypatch.setattr(loop, "make_trial", counted_make_trial)
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         yield counts
@@ -108,7 +108,7 @@ def test_one_run_traces_and_compiles_the_program_once(monkeypatch, devices):
     cfg = config.load(NAME, {**TINY, "devices": devices})
     monkeypatch.setattr(executables, "_root", None)  # no store (an earlier test may have one on)
     with counting(monkeypatch) as counts:
-        res = experiment.run(cfg)
+        res = runner.run(cfg)
     assert np.all(np.isfinite(res.returns))
     assert dict(counts) == {
         "program traces": 1,
@@ -129,8 +129,8 @@ def test_new_hyperparameter_values_reuse_the_program(monkeypatch):
     cfg, static = _tiny()
     seeds = np.arange(2, dtype=np.uint32)
     with counting(monkeypatch) as counts:
-        prog = experiment.build(static)
-        hp0 = prog.place(experiment.batch_hp(cfg, 2))
+        prog = runner.build(static)
+        hp0 = prog.place(runner.batch_hp(cfg, 2))
         compiled = prog.fn.trace(seeds, hp0).lower().compile()
         base = np.asarray(compiled(seeds, hp0)[0])
         jitted = np.asarray(prog.fn(seeds, hp0)[0])  # the jit call path reuses the AOT executable
@@ -138,7 +138,7 @@ def test_new_hyperparameter_values_reuse_the_program(monkeypatch):
         assert first == {"program traces": 1, "trial traces": 1, "jit traces": 1, "xla compiles": 1}
         changed = []
         for overrides in VARIANTS.values():
-            hp = prog.place(experiment.batch_hp(config.load(NAME, {**TINY, **overrides}), 2))
+            hp = prog.place(runner.batch_hp(config.load(NAME, {**TINY, **overrides}), 2))
             assert _avals(hp) == _avals(hp0), overrides
             prog.fn.trace(seeds, hp)  # a trace-cache hit: no new trace
             out = np.asarray(compiled(seeds, hp)[0])  # the AOT executable rejects other avals
@@ -151,9 +151,9 @@ def test_new_hyperparameter_values_reuse_the_program(monkeypatch):
 
 def test_hyperparameter_leaves_are_strong_float32_and_int32():
     cfg, static = _tiny()
-    prog = experiment.build(static)
+    prog = runner.build(static)
     seeds = np.arange(2, dtype=np.uint32)
-    hp = prog.place(experiment.batch_hp(cfg, 2))
+    hp = prog.place(runner.batch_hp(cfg, 2))
     names = _leaf_names(hp)
     leaves = jax.tree.leaves(hp)
     not_arrays = [n for n, x in zip(names, leaves, strict=True) if not hasattr(x, "dtype")]

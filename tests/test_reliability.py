@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from vgbp_jax import cli, config, envs, experiment
+from vgbp_jax import cli, config, envs, runner
 from vgbp_jax.approx import llr, lstd, rbf
 
 NAME = "pendulum-vgbp-lstd"
@@ -164,9 +164,9 @@ def test_a_seed_alone_equals_the_seed_in_a_batch_on_the_command_line(first_run, 
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_a_seed_alone_equals_the_seed_in_a_batch(name):
-    """Bitwise, every trial (the default micro-batch: see experiment.build)."""
-    batch = experiment.run(tiny_config(name, {"seeds": 4, "seed": 0})).returns
-    alone = experiment.run(tiny_config(name, {"seeds": 1, "seed": 2})).returns
+    """Bitwise, every trial (the default micro-batch: see runner.build)."""
+    batch = runner.run(tiny_config(name, {"seeds": 4, "seed": 0})).returns
+    alone = runner.run(tiny_config(name, {"seeds": 1, "seed": 2})).returns
     assert batch.shape == (4, TRIALS) and alone.shape == (1, TRIALS)
     assert np.all(np.isfinite(batch))
     assert len(np.unique(batch[:, 0])) == 4  # the seeds differ, so the comparison means something
@@ -193,8 +193,8 @@ MICRO_BATCH_REASON = (
 def test_a_seed_alone_equals_the_seed_in_a_batch_without_micro_batches(name):
     if "micro_batch" not in config.schema():
         pytest.skip("no micro_batch setting")
-    batch = experiment.run(tiny_config(name, {"seeds": 4, "seed": 0, "micro_batch": 0})).returns
-    alone = experiment.run(tiny_config(name, {"seeds": 1, "seed": 2, "micro_batch": 0})).returns
+    batch = runner.run(tiny_config(name, {"seeds": 4, "seed": 0, "micro_batch": 0})).returns
+    alone = runner.run(tiny_config(name, {"seeds": 1, "seed": 2, "micro_batch": 0})).returns
     np.testing.assert_allclose(alone[0], batch[2], rtol=1e-5)
 
 
@@ -507,7 +507,7 @@ def run_rows(name: str, rows: list[dict]) -> tuple[np.ndarray, list[list[str]]]:
     static = config.static_part(cfgs[0])
     assert all(config.static_part(c) == static for c in cfgs), "only traced settings may vary"
     if static not in _PROGRAMS:
-        _PROGRAMS[static] = experiment.build(
+        _PROGRAMS[static] = runner.build(
             {k: list(v) if isinstance(v, tuple) else v for k, v in static}
         )
     prog = _PROGRAMS[static]
@@ -517,9 +517,7 @@ def run_rows(name: str, rows: list[dict]) -> tuple[np.ndarray, list[list[str]]]:
         chunk = cfgs[lo : lo + size]
         n = len(chunk)
         chunk = chunk + [chunk[-1]] * (size - n)
-        hp = jax.tree.map(
-            lambda *xs: np.concatenate(xs), *[experiment.batch_hp(c, 1) for c in chunk]
-        )
+        hp = jax.tree.map(lambda *xs: np.concatenate(xs), *[runner.batch_hp(c, 1) for c in chunk])
         seeds = np.array([c["seed"] for c in chunk], np.uint32)
         r, *_, state = prog.fn(seeds, prog.place(hp))
         returns.append(np.asarray(r)[:n])
@@ -982,7 +980,7 @@ INVALID = st.one_of(
 
 
 class RunReached(Exception):
-    """experiment.run was called: the input got past validation."""
+    """runner.plan was called: the input got past validation."""
 
 
 def _must_not_run(cfg, **kwargs):
@@ -1006,7 +1004,7 @@ def test_the_invalid_strategies_match_the_schema():
 def assert_refused(name: str, sets: list[str]) -> None:
     """``vgbp run NAME --set ...`` exits 2 with one line, before the run, writing nothing."""
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
-        mp.setattr(experiment, "plan", _must_not_run)
+        mp.setattr(runner, "plan", _must_not_run)
         out = Path(tmp) / "out"
         out.mkdir()
         argv = ["run", name, "--no-progress", "--out", str(out)]
@@ -1048,7 +1046,7 @@ def test_settings_beyond_float32s_ranges_are_refused(name, key, value):
 
 
 def test_set_devices_is_validated(tmp_path, monkeypatch):
-    monkeypatch.setattr(experiment, "plan", _must_not_run)
+    monkeypatch.setattr(runner, "plan", _must_not_run)
     rc, _, stderr = run_main(["run", NAME, "--set", "devices=-1", "--out", str(tmp_path / "o")])
     assert rc == 2
     assert_one_error_line(stderr)
@@ -1072,7 +1070,7 @@ def test_set_devices_is_honoured(args, devices, tmp_path, monkeypatch):
         seen.append(cfg["devices"])
         raise RunReached
 
-    monkeypatch.setattr(experiment, "plan", capture)
+    monkeypatch.setattr(runner, "plan", capture)
     with pytest.raises(RunReached):
         run_main(["run", NAME, "--no-progress", *args, "--out", str(tmp_path / "o")])
     assert seen == [devices]
@@ -1123,7 +1121,7 @@ def test_a_successful_run_leaves_no_temporary_files(first_run):
 def test_out_below_a_file_is_status_2_before_running(below, tmp_path, monkeypatch):
     """--out below an existing file: one line, status 2, before the run; the file is kept."""
     (tmp_path / "file").write_text("keep")
-    monkeypatch.setattr(experiment, "plan", _must_not_run)
+    monkeypatch.setattr(runner, "plan", _must_not_run)
     rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(tmp_path / below)])
     assert rc == 2
     assert_one_error_line(stderr)
@@ -1136,7 +1134,7 @@ def test_out_below_a_file_is_status_2_before_running(below, tmp_path, monkeypatc
 def test_out_in_an_unwritable_folder_is_status_2_before_running(tmp_path, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir(mode=0o500)
-    monkeypatch.setattr(experiment, "plan", _must_not_run)
+    monkeypatch.setattr(runner, "plan", _must_not_run)
     try:
         rc, stdout, stderr = run_main(["run", NAME, "--no-progress", "--out", str(locked / "o")])
     finally:

@@ -15,7 +15,7 @@ import pytest
 import xarray as xr
 from clihelp import run_main
 
-from vgbp_jax import config, experiment
+from vgbp_jax import config, runner
 from vgbp_jax import sweep as sweeps
 
 GRID = """
@@ -75,14 +75,14 @@ def test_dataset_opens_with_one_dim_per_axis(finished):
 def test_grid_equals_points_run_one_by_one(finished, grid_file):
     """Every point of the grid against its own `vgbp run`-equivalent batch of 3 seeds.
 
-    Bitwise: runs are computed in micro-batches of a fixed size (experiment.build), so a run's
+    Bitwise: runs are computed in micro-batches of a fixed size (runner.build), so a run's
     numbers do not depend on what runs beside it."""
     out, _ = finished
     spec = sweeps.load(str(grid_file))
     with xr.open_dataset(out / "results.nc") as ds:
         grid = ds["returns"].values
     for p in spec.points:
-        alone = experiment.run(p.cfg).returns
+        alone = runner.run(p.cfg).returns
         np.testing.assert_array_equal(grid[p.index], alone)
 
 
@@ -282,7 +282,7 @@ def test_a_sweep_keeps_the_greedy_test_of_the_points_that_ask_for_it(tmp_path):
     for p in spec.points:
         summary = json.loads((out / "points" / f"{p.index:04d}" / "summary.json").read_text())
         if p.cfg["greedy_test"]:
-            np.testing.assert_array_equal(g[p.index], experiment.run(p.cfg).greedy_returns)
+            np.testing.assert_array_equal(g[p.index], runner.run(p.cfg).greedy_returns)
             np.testing.assert_allclose(summary["greedy_test_mean"], g[p.index].mean(axis=0))
         else:
             assert np.isnan(g[p.index]).all() and "greedy_test_mean" not in summary

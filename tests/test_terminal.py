@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-from vgbp_jax import config, experiment, results
+from vgbp_jax import config, results, runner
 
 TINY = {
     "seeds": 3,
@@ -21,7 +21,7 @@ TINY = {
 
 def test_early_terminations_are_masked_per_seed():
     cfg = config.load("manipulator-vgbp-lstd", TINY)
-    res = experiment.run(cfg)
+    res = runner.run(cfg)
     assert res.terminated.shape == (3, 4)
     assert res.terminated.any(), "the tiny range should end some trials early"
     # Every stored model sample is a step that happened: a terminated trial stored fewer than
@@ -50,8 +50,8 @@ def test_terminal_fraction_counts_the_last_fifth():
 
 def test_greedy_trajectories_stop_at_a_terminal_state():
     cfg = config.load("manipulator-vgbp-lstd", {**TINY, "trials": 2})
-    res = experiment.run(cfg)
-    ev = experiment.evaluate(res.program, res.final_state, res.hp)
+    res = runner.run(cfg)
+    ev = runner.evaluate(res.program, res.final_state, res.hp)
     assert ev.states.shape == (3, 4, 201, 4)  # every seed from each of the four corners
     np.testing.assert_allclose(ev.states[0, :, 0], np.reshape(cfg["env.s0"], (4, 4)))
     for seed, start in np.ndindex(3, 4):

@@ -416,8 +416,8 @@ def _error_line(line: str) -> None:
 def _check_sweep(spec) -> None:
     """What a sweep's points cannot say alone, refused before its folder is prepared: their
     numbers in the float type just chosen, and the devices of each program, which computes the
-    runs of all its points together (``experiment.resolve_devices``, as ``sweep.run`` calls it)."""
-    from vgbp_jax import config, experiment
+    runs of all its points together (``runner.resolve_devices``, as ``sweep.layout`` calls it)."""
+    from vgbp_jax import config, runner
     from vgbp_jax import sweep as sweeps
 
     for point in spec.points:
@@ -426,7 +426,7 @@ def _check_sweep(spec) -> None:
         except config.ConfigError as exc:
             raise config.ConfigError(f"sweep point {point.index}: {exc}") from None
     for points in sweeps.programs(spec):
-        experiment.resolve_devices({**points[0].cfg, "seeds": len(points) * spec.seeds})
+        runner.resolve_devices({**points[0].cfg, "seeds": len(points) * spec.seeds})
 
 
 def cmd_bench(args) -> int:
@@ -575,7 +575,7 @@ def _run_baseline(args, cfg: dict, out: Path) -> int:
 
 def _run_into(args, cfg: dict, out: Path) -> int:
     """``vgbp run`` once its folder is checked and held: run, then write the results."""
-    from vgbp_jax import experiment
+    from vgbp_jax import runner
 
     trials = cfg["trials"]
     bar = None
@@ -592,11 +592,11 @@ def _run_into(args, cfg: dict, out: Path) -> int:
     def start_bar():
         # Created once compilation is done, so its rate and time left describe the run itself.
         # It appears only if the run lasts more than a moment (delay), and is advanced after
-        # each chunk of trials (experiment.progress_chunk: about 20 updates a run).
+        # each segment of trials (runner.segment_trials: about 20 updates a run).
         nonlocal bar
         desc = cfg["experiment"]
         if runs.chunks > 1:  # the bar then counts the trials of every chunk
-            desc += f" ({runs.chunks} chunks of {runs.size} runs)"
+            desc += f" ({runs.chunks} chunks of {runs.layout.runs} runs)"
         bar = _progress_bar(trials * runs.chunks, desc, delay=0.5)
 
     def on_trial(done, total) -> None:
@@ -605,10 +605,10 @@ def _run_into(args, cfg: dict, out: Path) -> int:
     # More seeds than the memory budget holds run in chunks of runs, one after another (the
     # paper's 20 seeds are one chunk); every chunk but the last is evaluated at once and its
     # agents dropped, so the host holds at most one chunk's agents.
-    runs = experiment.plan(
+    runs = runner.plan(
         cfg,
         on_trial=None if args.no_progress else on_trial,
-        memory_gb=args.memory_gb or experiment.DEFAULT_MEMORY_GB,
+        memory_gb=args.memory_gb or runner.DEFAULT_MEMORY_GB,
     )
     parts, evaluations = [], []
     try:
@@ -620,7 +620,7 @@ def _run_into(args, cfg: dict, out: Path) -> int:
     finally:
         if bar is not None:
             bar.close()
-    last, res = parts[-1], experiment.join_runs(parts)
+    last, res = parts[-1], runner.join_runs(parts)
     if writers.is_alive():
         writers.join()
     from vgbp_jax import files, plots, results
@@ -645,7 +645,7 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         compile_seconds=res.compile_seconds,
         run_seconds=res.run_seconds,
         steps=steps,
-        passive_return=experiment.passive_returns([cfg])[0],
+        passive_return=runner.passive_returns([cfg])[0],
         terminated=res.terminated,
         greedy_returns=res.greedy_returns,
     )
@@ -658,7 +658,7 @@ def _run_into(args, cfg: dict, out: Path) -> int:
         # The learning curve needs only the summary: drawn (in memory, 0.3 s) while the devices
         # evaluate the final policies and the main thread waits for them.
         curve = pool.submit(_png, functools.partial(plots.learning_curve, summary))
-        evaluation = experiment.join_evaluations([*evaluations, runs.evaluate(last)])
+        evaluation = runner.join_evaluations([*evaluations, runs.evaluate(last)])
         # a new dict: the learning curve's thread may still read the summary
         final = evaluation.rewards.astype(float).sum(axis=-1)  # (seed, start), as results.nc's
         summary = {**summary, **results.final_greedy_summary(final)}
@@ -713,11 +713,11 @@ def _nonfinite_what(returns, nonfinite, at: tuple, cfg: dict) -> str:
     non-finite part), or both."""
     import numpy as np
 
-    from vgbp_jax import experiment
+    from vgbp_jax import runner
 
     what = [] if np.isfinite(returns[at]) else ["return"]
     if nonfinite[at] >= 0:
-        what.append(f"agent state ({experiment.state_parts(cfg)[nonfinite[at]]})")
+        what.append(f"agent state ({runner.state_parts(cfg)[nonfinite[at]]})")
     return " and ".join(what)
 
 
@@ -766,7 +766,7 @@ def host_devices(requested: int) -> None:
     core the seeds of a run are split over the cores (measured 1.9x on 2 cores). Never more than
     one per core: more would only pad the runs to more shares on the same cores (``--devices 99``
     made 2 seeds 990 runs, 12.7 GB); asking for more is then refused, as ``--set devices=99``
-    is (``experiment.resolve_devices``). Leaves an explicit setting in XLA_FLAGS alone, and does
+    is (``runner.resolve_devices``). Leaves an explicit setting in XLA_FLAGS alone, and does
     nothing once a backend is running (the flag is read then).
     """
     cores = os.cpu_count() or 1

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vgbp_jax import experiment
+from vgbp_jax import loop
 from vgbp_jax.config import NONNEGATIVE, POSITIVE, ConfigError, Setting
 from vgbp_jax.envs.gymnax import INSTALL
 
@@ -154,11 +154,11 @@ def trial_seconds(params) -> float:
 def start_states(env, params, n: int) -> tuple[jax.Array, Any]:
     """The starts of a greedy test, as a batch of (obs, state): the engine's systems' own start
     states (one for the pendulum, four corners for the manipulator), or ``n`` random starts of a
-    gymnax system reset with ``experiment.start_keys``: the starts the engine's own greedy
+    gymnax system reset with ``loop.start_keys``: the starts the engine's own greedy
     evaluations use, the same for every run, method and trial."""
     if isinstance(env, gx._System):
         return jax.vmap(lambda k: env.start(params, k))(jnp.arange(env.start_states))
-    keys = experiment.start_keys(n)
+    keys = loop.start_keys(n)
     return jax.vmap(lambda k: env.reset_env(k, params))(keys)
 
 
@@ -365,11 +365,11 @@ def train(cfgs: list[dict[str, Any]], on_trial: Callable | None = None) -> dict[
         return learning, greedy, final_greedy(env, params, a, ts)
 
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - n_runs, axis=0)])  # noqa: E731
-    args = (experiment.run_keys(pad(seeds)), {k: pad(v) for k, v in values.items()})
+    args = (loop.run_keys(pad(seeds)), {k: pad(v) for k, v in values.items()})
 
     def program_fn(keys, values):
         batch = lambda k, v, _group: jax.vmap(one)(k, v)  # noqa: E731
-        return experiment.in_micro_batches(batch, micro, keys, values)
+        return loop.in_micro_batches(batch, micro, keys, values)
 
     t0 = time.perf_counter()
     program = jax.jit(program_fn).lower(*args).compile()

@@ -176,7 +176,7 @@ def started_with(spec, groups, out: Path, force: bool) -> dict[str, Any]:
     code, how the runs are cut into chunks (which decides each process's share), the folder."""
     from vgbp_jax import provenance
 
-    layout = [(g.size, g.devices, [p.index for p in g.points]) for g in groups]
+    layout = [(dataclasses.astuple(g.layout), [p.index for p in g.points]) for g in groups]
     identity = provenance.identity()
     return {
         "sweep": spec.digest(),

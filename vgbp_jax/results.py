@@ -124,7 +124,7 @@ def dataset(
     with ``greedy_returns`` (``greedy_test``) also ``greedy_test_returns`` (seed, trial): the
     return of the greedy policy after each trial.
 
-    With an ``evaluation`` (experiment.Evaluation) of the final agents it also holds what the
+    With an ``evaluation`` (runner.Evaluation) of the final agents it also holds what the
     figures of ``vgbp plot`` need: ``greedy_states`` (seed, time, state), ``greedy_actions``
     (seed, step, action), ``greedy_return`` (seed, start), its mean over the start states
     ``greedy_return_mean`` (seed) and, for a two-dimensional state, ``policy`` (seed,

@@ -47,11 +47,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 import xarray as xr
 
-from vgbp_jax import config, experiment, files, provenance, results
+from vgbp_jax import config, files, provenance, results, runner
 from vgbp_jax.config import ConfigError
 
 SWEEP_KEYS = {"experiment", "mode", "seeds", "seed", "set", "axes", "points", "memory_gb", "title"}
@@ -148,7 +147,7 @@ def load(name: str, devices: int | None = None, memory_gb: float | None = None) 
     _check_distinct(points)
     if len({(p.cfg["seeds"], p.cfg["trials"], p.cfg["seed"]) for p in points}) > 1:
         raise ConfigError("sweep: every point must have the same seeds and trials")
-    budget = float(memory_gb or spec.get("memory_gb", experiment.DEFAULT_MEMORY_GB))
+    budget = float(memory_gb or spec.get("memory_gb", runner.DEFAULT_MEMORY_GB))
     return Sweep(
         path.stem, spec["experiment"], axes, mode, points, budget, spec.get("title", path.stem)
     )
@@ -213,7 +212,7 @@ class SweepResult:
     computed_chunks: int
     reused_chunks: int
     point_seconds: np.ndarray  # each point's share of its program's run time (this invocation)
-    nonfinite: np.ndarray | None = None  # (points, seeds, trials): see experiment.RunResult
+    nonfinite: np.ndarray | None = None  # (points, seeds, trials): see runner.RunResult
 
     @property
     def seed_steps_per_second(self) -> float:
@@ -227,18 +226,15 @@ class Group:
 
     index: int
     points: list[Point]
-    prog: experiment.Program
-    size: int  # runs per chunk (every chunk padded to it: one shape, one compilation)
-    devices: int
+    prog: runner.Program
+    layout: runner.Layout  # its chunks: one shape, one compilation
 
     @property
     def runs_per_device(self) -> int | None:
         """Runs computed together on a device, where the numbers depend on it (no micro-batch):
         then a chunk may be reused only by a layout with the same number; None where they
         do not (with micro-batches a run's numbers are bitwise the same in any chunk)."""
-        if self.points[0].cfg.get("micro_batch", 0):
-            return None
-        return self.size // self.devices
+        return None if self.layout.micro_batch else self.layout.share
 
 
 CHUNK_FORMAT = 2  # chunks of format 1 recorded neither their runs nor what made them
@@ -272,7 +268,7 @@ class Chunk:
     greedy: np.ndarray | None
     run_seconds: float
     identity: dict[str, Any]
-    nonfinite: np.ndarray | None = None  # (rows, trials): see experiment.RunResult
+    nonfinite: np.ndarray | None = None  # (rows, trials): see runner.RunResult
 
 
 class DamagedChunk(ValueError):
@@ -378,7 +374,8 @@ SHARED_MICRO_BATCHES = 2  # micro-batches per device in a chunk of a sweep share
 def layout(
     sweep: Sweep, on_trial: Callable[[int, int], None] | None = None, shared: bool = False
 ) -> list[Group]:
-    """Each program's points, built program, chunk size and devices.
+    """Each program's points, built program and ``runner.Layout`` (its chunks, shares and
+    micro-batches).
 
     ``shared``: for a sweep whose chunks processes share (``run``'s ``share``), chunks of at
     most ``SHARED_MICRO_BATCHES`` micro-batches per device, so that every process gets several
@@ -386,17 +383,13 @@ def layout(
     on the number of processes; with ``micro_batch = 0`` it stays as without sharing, since the
     numbers then depend on the runs computed together."""
     groups = []
-    n_seeds = sweep.seeds
     for g, pts in enumerate(programs(sweep)):
-        static = config.static_settings(pts[0].cfg)
-        devices = experiment.resolve_devices({**pts[0].cfg, "seeds": len(pts) * n_seeds})
-        prog = experiment.build(static, on_trial, devices)
-        size = min(len(pts) * n_seeds, experiment.chunk_runs(prog, pts[0].cfg, sweep.memory_gb))
-        micro = pts[0].cfg.get("micro_batch", 0)
-        if shared and micro:
-            size = min(size, SHARED_MICRO_BATCHES * micro * devices)
-        size += (-size) % devices
-        groups.append(Group(g, pts, prog, size, devices))
+        runs, cfg = len(pts) * sweep.seeds, pts[0].cfg
+        devices = runner.resolve_devices({**cfg, "seeds": runs})
+        prog = runner.build(config.static_settings(cfg), on_trial, devices)
+        most = SHARED_MICRO_BATCHES if shared else None
+        layout = runner.Layout.of_sweep(prog, cfg, runs, sweep.memory_gb, most)
+        groups.append(Group(g, pts, prog, layout))
     return groups
 
 
@@ -414,14 +407,17 @@ def chunk_rows(
     with the same numbers, never left out)."""
     pairs = list(zip(groups, todo, strict=True))
     if share is None:
-        return [[left[lo : lo + g.size] for lo in range(0, len(left), g.size)] for g, left in pairs]
+        return [
+            [left[lo : lo + g.layout.runs] for lo in range(0, len(left), g.layout.runs)]
+            for g, left in pairs
+        ]
     process, processes = share
     out, number = [], 0
     for g, left in pairs:
-        blocks = -(-len(g.points) * n_seeds // g.size)
+        size, blocks = g.layout.runs, g.layout.chunks(len(g.points) * n_seeds)
         mine = []
         for k in range(blocks):
-            rows = left[(left >= k * g.size) & (left < (k + 1) * g.size)]
+            rows = left[(left >= k * size) & (left < (k + 1) * size)]
             if (number + k) % processes == process and len(rows):
                 mine.append(rows)
         out.append(mine)
@@ -511,22 +507,14 @@ def run(
             report(False)
         point_of = np.repeat(np.array([p.index for p in g.points]), n_seeds)
         seed_of = np.tile(seeds, len(g.points))
-        hp_all = experiment.stack_hp([experiment.batch_hp(p.cfg, n_seeds) for p in g.points])
-        compiled = None
-        for rows in rows_of_chunks:
-            hp = jax.tree.map(lambda x: x[rows], hp_all)  # noqa: B023
-            res, compiled_now = experiment.run_batch(
-                g.prog,
-                seed_of[rows],
-                hp,
-                on_compiled=on_compiled if compiled is None else None,
-                compiled=compiled,
-                pad_to=g.size,
-            )
-            if compiled is None:
+        hp_all = runner.stack_hp([runner.batch_hp(p.cfg, n_seeds) for p in g.points])
+        chunk_results = runner.run_chunks(
+            g.prog, g.layout, seed_of, hp_all, rows_of_chunks, on_compiled
+        )
+        for k, (rows, res) in enumerate(zip(rows_of_chunks, chunk_results, strict=True)):
+            if k == 0:  # the chunk that compiled the program (or loaded it)
                 compiled_programs += 1
                 compile_s += res.compile_seconds
-            compiled = compiled_now
             run_s += res.run_seconds
             group_s += res.run_seconds
             point, seed = point_of[rows], seed_of[rows].astype(np.int64)
@@ -570,7 +558,7 @@ def write(sweep: Sweep, res: SweepResult, out: Path) -> dict[str, Any]:
     n_seeds = res.returns.shape[1]
     seeds = np.arange(sweep.points[0].cfg["seed"], sweep.points[0].cfg["seed"] + n_seeds)
     entries, summaries = [], []
-    passive = experiment.passive_returns([p.cfg for p in sweep.points])
+    passive = runner.passive_returns([p.cfg for p in sweep.points])
     for p in sweep.points:
         d = out / "points" / f"{p.index:04d}"
         d.mkdir(parents=True, exist_ok=True)

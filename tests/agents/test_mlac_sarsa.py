@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vgbp_jax import agents, config, envs, experiment
+from vgbp_jax import agents, config, envs, runner
 from vgbp_jax.agents import rates, sarsa
 from vgbp_jax.agents.base import Transition
 from vgbp_jax.approx import llr
@@ -317,7 +317,7 @@ def test_short_runs_learn(name, overrides, trials, gain):
     """A few seeds improve clearly on their first trials (the learning-quality figures come from
     the 20-seed runs in the README)."""
     cfg = config.load(name, {"seeds": 3, "trials": trials, **overrides})
-    res = experiment.run(cfg)
+    res = runner.run(cfg)
     first = res.returns[:, :5].mean()
     last = res.returns[:, -10:].mean()
     assert np.isfinite(res.returns).all()

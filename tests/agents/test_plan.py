@@ -14,7 +14,7 @@ import pytest
 import xarray as xr
 from clihelp import run_main
 
-from vgbp_jax import agents, config, envs, experiment
+from vgbp_jax import agents, config, envs, loop
 from vgbp_jax.agents import components, ilqr, vgbp
 from vgbp_jax.approx import llr
 
@@ -165,7 +165,7 @@ def test_greedy_test_trial_carries_the_plan(x64):
     agent, hp, _ = agent_setup(jnp.float64, **{"plan.horizon": 4, "plan.candidates": 2})
     state = learned_state(agent, hp)
     env = env_pendulum()
-    _, actions, _ = experiment.make_rollout(env, agent, 6)(state, hp, 0, jax.random.PRNGKey(0))
+    _, actions, _ = loop.make_rollout(env, agent, 6)(state, hp, 0, jax.random.PRNGKey(0))
     memo, chained, alone = state, [], []
     obs = env.reset(jax.random.PRNGKey(0), hp["env"], 0)[0]
     for _ in range(6):

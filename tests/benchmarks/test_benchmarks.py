@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vgbp_jax import config, experiment
+from vgbp_jax import config, runner
 from vgbp_jax.approx import llr, lstd, rbf
 
 SEEDS = 20
@@ -71,7 +71,7 @@ def test_bench_lstd_trial_update(benchmark):
 @pytest.mark.benchmark
 def test_bench_short_experiment(benchmark):
     cfg = config.load("pendulum-vgbp-lstd", {"seeds": SEEDS, "trials": 10})
-    res = benchmark.pedantic(experiment.run, args=(cfg,), rounds=1, iterations=1)
+    res = benchmark.pedantic(runner.run, args=(cfg,), rounds=1, iterations=1)
     assert np.all(np.isfinite(res.returns))
 
 
@@ -79,7 +79,7 @@ def test_bench_short_experiment(benchmark):
 def test_paper_scale_vgbp_lstd_run():
     """The main job, 20 seeds x 200 trials: the foundation issue's learning-quality bars that this
     implementation meets (the convergence-trial bar it does not; see the README)."""
-    res = experiment.run(config.load("pendulum-vgbp-lstd", {"devices": 0}))
+    res = runner.run(config.load("pendulum-vgbp-lstd", {"devices": 0}))
     mean = res.returns.mean(axis=0)
     assert mean[0] <= -3000
     assert mean[-20:].mean() >= -1200

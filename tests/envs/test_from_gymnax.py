@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from clihelp import run_main
 
-from vgbp_jax import config, envs, experiment
+from vgbp_jax import config, envs, loop, runner
 from vgbp_jax.envs.base import wrap_angle
 
 # CI installs the extra, so there a missing gymnax is a failure, not a skip
@@ -94,11 +94,13 @@ def test_random_starts_are_per_seed_and_the_same_alone_and_in_a_batch():
     greedy tests alike (its starts come from its own keys)."""
     settings = {**SMALL, "trials": 3, "devices": 1, "seeds": 3, "micro_batch": 1}
     cfg = config.load(NAME, {**settings, "explore.sigma": 0.0})
-    prog = experiment.build(config.static_settings(cfg))
-    hp = experiment.batch_hp(cfg, 3)
-    batch, compiled = experiment.run_batch(prog, np.arange(3), hp)
+    prog = runner.build(config.static_settings(cfg))
+    hp = runner.batch_hp(cfg, 3)
+    batch, compiled = runner.run_batch(prog, np.arange(3), hp)
     one = jax.tree.map(lambda x: x[1:2], hp)
-    alone, _ = experiment.run_batch(prog, np.array([1]), one, compiled=compiled, pad_to=3)
+    alone, _ = runner.run_batch(
+        prog, np.array([1]), one, compiled=compiled, layout=runner.Layout.one_chunk(prog, 3)
+    )
     assert len(set(batch.returns[:, 0].tolist())) == 3
     assert batch.returns[1].tobytes() == alone.returns[0].tobytes()
     assert batch.greedy_returns[1].tobytes() == alone.greedy_returns[0].tobytes()
@@ -132,7 +134,7 @@ def test_an_exact_model_is_refused():
 
 def test_the_shipped_experiment_runs_and_records_the_greedy_return_over_random_starts(tmp_path):
     """The TOML as shipped, 2 seeds x 3 trials: the final policies are evaluated from the fixed
-    set of 100 random starts (gymnax's reset with experiment.start_keys, the same for both seeds),
+    set of 100 random starts (gymnax's reset with loop.start_keys, the same for both seeds),
     the summary's final greedy return is their mean, and the passive return is gymnax's own
     zero-torque return from those starts."""
     out = tmp_path / "run"
@@ -150,7 +152,7 @@ def test_the_shipped_experiment_runs_and_records_the_greedy_return_over_random_s
     )
 
     genv, gparams = gymnax.make("Pendulum-v1")
-    keys = experiment.start_keys(100)
+    keys = loop.start_keys(100)
     _, starts = jax.vmap(genv.reset_env, in_axes=(0, None))(keys, gparams)
     first = np.stack([np.asarray(wrap_angle(starts.theta)), np.asarray(starts.theta_dot)], -1)
     for seed in range(2):

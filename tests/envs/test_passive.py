@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vgbp_jax import config, experiment
+from vgbp_jax import config, runner
 from vgbp_jax.reference import pendulum as ref
 
 
@@ -16,7 +16,7 @@ def test_pendulum_passive_return_matches_the_numpy_simulator():
     for _ in range(100):
         total += ref.pendulum_reward(s, 0.0)
         s = ref.pendulum_step(s, 0.0)
-    (got,) = experiment.passive_returns([config.load("pendulum-vgbp-lstd")])
+    (got,) = runner.passive_returns([config.load("pendulum-vgbp-lstd")])
     assert got == pytest.approx(total, rel=1e-6)
     assert got == pytest.approx(-500 * np.pi**2, rel=1e-6)
 
@@ -28,7 +28,7 @@ def test_manipulator_passive_return_is_the_corners_at_rest():
     corners = np.reshape(cfg["env.s0"], (4, 4))
     q = np.asarray(cfg["env.q"], float)
     want = np.mean([-(q * c * c).sum() * cfg["env.steps"] for c in corners])
-    (got,) = experiment.passive_returns([cfg])
+    (got,) = runner.passive_returns([cfg])
     assert got == pytest.approx(want, rel=1e-6)
     assert got == pytest.approx(-50000.0, rel=1e-6)
 
@@ -39,6 +39,6 @@ def test_passive_return_follows_traced_reward_weights_in_one_batch():
     base = config.load("pendulum-vgbp-lstd")
     doubled = config.load("pendulum-vgbp-lstd", {"env.q": [10.0, 0.1]})
     manip = config.load("manipulator-vgbp-lstd")
-    got = experiment.passive_returns([base, manip, doubled])
+    got = runner.passive_returns([base, manip, doubled])
     assert got[1] == pytest.approx(-50000.0, rel=1e-6)
     assert got[2] == pytest.approx(2 * got[0], rel=1e-6)

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from vgbp_jax import config, executables, experiment, native
+from vgbp_jax import config, executables, native, runner
 from vgbp_jax.approx import llr
 
 has_compiler = shutil.which(os.environ.get("CXX") or "c++") is not None
@@ -154,10 +154,10 @@ def test_bad_k_is_refused():
 def test_a_run_is_bitwise_the_same_with_top_k(monkeypatch):
     """The kernel changes nothing but the speed: every return and the final agents equal."""
     cfg = config.load("pendulum-vgbp-lstd", {"seeds": 2, "trials": 3})
-    fast = experiment.run(cfg)
+    fast = runner.run(cfg)
     jax.clear_caches()
     monkeypatch.setattr(native, "available", lambda: False)
-    slow = experiment.run(cfg)
+    slow = runner.run(cfg)
     jax.clear_caches()
     np.testing.assert_array_equal(fast.returns, slow.returns)
     for a, b in zip(

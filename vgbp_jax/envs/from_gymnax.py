@@ -17,7 +17,7 @@ and what the reward is. ``GymnaxPendulum`` is gymnax's ``Pendulum-v1``
 
 Starts are random: trial ``k`` starts from gymnax's reset with the trial's reset key, drawn from
 the run's key stream (so a seed's starts are the same alone, in a batch or on several devices),
-and the greedy evaluations play from a fixed set of random starts (``experiment.start_keys``),
+and the greedy evaluations play from a fixed set of random starts (``loop.start_keys``),
 the same for every seed, run and method: ``start_states`` of them for the final policies,
 ``test_starts`` for the greedy test after every trial.
 
@@ -71,11 +71,11 @@ class FromGymnax:
     params_type: type
     state_dim: int
     action_dim: int
-    # The greedy evaluations' random starts (experiment.start_keys, a fixed set; the rejax
+    # The greedy evaluations' random starts (loop.start_keys, a fixed set; the rejax
     # baselines' too): of the final policies, and of the greedy test after every trial
     start_states = 100
     test_starts = 10
-    start_long_name = "random start: gymnax's reset with the key experiment.start_keys(100)[start]"
+    start_long_name = "random start: gymnax's reset with the key loop.start_keys(100)[start]"
     # gymnax's step stops gradients: an exact model (model.kind = "exact") would be all zeros
     differentiable = False
 

@@ -1,15 +1,33 @@
-"""The generic experiment loop, built as one jitted program.
+"""Running many runs as compiled programs: chunks of runs, device shares, micro-batches.
 
-A run (one seed of one configuration) is ``trials`` trials of ``env.steps`` steps. The program scans
-over trials; inside each trial it vmaps one trial over the run axis (every seed, and later every
-sweep point), and a trial scans over steps. ``vmap(scan)`` and ``scan(vmap)`` are the same
-computation, but with the run axis inside, the trials of the whole batch can be cut into chunks,
-one dispatch each, so that a run reports its progress between them (``run_batch``).
+A run is one seed of one configuration (in a sweep, one (point, seed)); runs are independent, and
+``vgbp_jax.loop`` builds the trial of one. This module vmaps it over many runs, compiles the
+result once per shape and dispatches it. Its words, in this sense in ``vgbp run`` (``plan``),
+``vgbp sweep`` (``vgbp_jax.sweep``) and the sweeps shared by processes (``vgbp_jax.distributed``):
 
-Randomness: run ``seed`` gets the key ``fold_in(PRNGKey(0), seed)``; everything it draws derives
-from that key alone, whatever else runs beside it, and it is computed by the same code whatever
-else runs beside it (fixed micro-batches, one single-device program per device: see ``build``),
-so its numbers are bitwise the same alone, in a batch, in a sweep or on several devices.
+- chunk: the runs of one call of a program. A run of more seeds than the memory budget holds,
+  or a sweep, goes in chunks, one after another (``run_chunks``); a sweep saves each chunk as one
+  file. Every chunk of a program is padded with copies of its last run to one number of runs
+  (the copies' results are dropped), so that the program is compiled once.
+- share: one device's part of a chunk, of equal size on every device; each device runs the same
+  single-device program on its own share (``build``).
+- micro-batch: the ``micro_batch`` runs of a share computed together, one micro-batch after
+  another (``loop.in_micro_batches``; 0: the whole share at once).
+- segment: with progress reports, a chunk's trials are dispatched in segments of
+  ``segment_trials`` trials, one dispatch each, with a report between them.
+
+``Layout`` says how one program's runs go: the devices, the micro-batch and the runs per chunk,
+from which follow the runs of one call (padded) and of one share. It is made once per program
+(``Layout.of_run``, ``Layout.of_sweep``), and all padding follows from it.
+
+The program scans over trials; inside each trial it vmaps one trial over the run axis, and a
+trial scans over steps. ``vmap(scan)`` and ``scan(vmap)`` are the same computation, but with the
+run axis inside, the trials can be cut into segments.
+
+Randomness: run ``seed`` gets the key ``loop.run_keys``; everything it draws derives from that key
+alone, and it is computed by the same code whatever else runs beside it (fixed micro-batches,
+one single-device program per device: see ``build``), so its numbers are bitwise the same alone,
+in a batch, in a sweep or on several devices.
 """
 
 from __future__ import annotations
@@ -21,145 +39,15 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vgbp_jax import agents, config, envs, executables
-from vgbp_jax.agents.base import Agent, Transition
-
-ROOT_SEED = 0
-
-
-def run_keys(seeds) -> jax.Array:
-    """One PRNG key per seed index; depends on the index only."""
-    root = jax.random.PRNGKey(ROOT_SEED)
-    return jax.vmap(lambda s: jax.random.fold_in(root, s))(jnp.asarray(seeds, jnp.uint32))
-
-
-def make_trial(env, agent: Agent, steps: int) -> Callable:
-    """One trial of one run: reset, ``steps`` interactions, the agent's end-of-trial update.
-
-    Returns (agent_state, (return, terminated)): the undiscounted sum of rewards of the trial and
-    whether it ended early in a terminal state.
-    """
-
-    def trial(agent_state, key, index, hp):
-        """Trial number ``index`` (0-based; an environment may start each trial elsewhere)."""
-        env_p = hp["env"]
-        k_reset, k_draw, k_env = jax.random.split(key, 3)
-        # All of the trial's random numbers up front (see agents/base.py): draw t is used by the
-        # action of step t and by the update after step t - 1.
-        noise = jax.vmap(agent.draw, in_axes=(0, None))(jax.random.split(k_draw, steps + 1), hp)
-        first = jax.tree.map(lambda x: x[0], noise)
-        later = jax.tree.map(lambda x: x[1:], noise)
-        obs, env_state = env.reset(k_reset, env_p, index)
-        action, agent_state = agent.act(agent_state, obs, first, jnp.int32(0), hp)
-        alive = jnp.ones((), obs.dtype)  # 0 once the trial has reached a terminal state
-
-        def step(carry, xs):
-            agent_state, env_state, obs, action, alive = carry
-            k, k_step, noise = xs
-            obs_next, env_state, r, _, info = env.step(k_step, env_state, action, env_p)
-            terminal = info.get("terminal", jnp.zeros((), bool)).astype(obs.dtype)
-            applied = jnp.clip(action, -env_p.a_max, env_p.a_max)
-            tr = Transition(obs, applied, r * alive, obs_next, terminal, alive)
-            agent_state = agent.observe(agent_state, tr, noise, hp)
-            action, agent_state = agent.act(agent_state, obs_next, noise, k + 1, hp)
-            alive = alive * (1.0 - terminal)
-            return (agent_state, env_state, obs_next, action, alive), tr
-
-        xs = (jnp.arange(steps, dtype=jnp.int32), jax.random.split(k_env, steps), later)
-        carry = (agent_state, env_state, obs, action, alive)
-        (agent_state, *_), traj = jax.lax.scan(step, carry, xs)
-        agent_state = agent.end_of_trial(agent_state, traj, hp)
-        return agent_state, (jnp.sum(traj.r), jnp.max(traj.terminal * traj.mask) > 0)
-
-    return trial
-
-
-# The seed of the greedy evaluations' start states, apart from the runs' keys (ROOT_SEED); the
-# rejax baselines (vgbp_jax.deeprl) use it too, so every method is evaluated from the same random
-# starts of a gymnax system.
-START_SEED = 2**31 - 1
-
-
-def start_keys(n: int) -> jax.Array:
-    """The reset keys of the ``n`` start states of a greedy evaluation: the same for every seed
-    and run, so that an environment with random starts (envs/from_gymnax.py) has a fixed set of
-    evaluation starts. The paper's systems ignore them (their starts are fixed)."""
-    return jax.random.split(jax.random.key(START_SEED), n)
-
-
-def make_rollout(env, agent: Agent, steps: int) -> Callable:
-    """A trial of ``agent``'s greedy policy (no exploration, no learning) from start state
-    ``start``, reset with ``reset_key``: (states (steps + 1, d), actions (steps, n_a), rewards
-    (steps,)); inert after a terminal state (the state held, no reward)."""
-    key = jax.random.PRNGKey(0)  # the steps' keys: every system here steps deterministically
-
-    def rollout(agent_state, hp, start, reset_key):
-        env_p = hp["env"]
-        obs, env_state = env.reset(reset_key, env_p, start)
-
-        def policy(memo, obs):
-            """The greedy action; ``memo``: what a ``greedy_step`` agent carries (else None)."""
-            if agent.greedy_step is None:
-                return agent.greedy(agent_state, obs, hp), memo
-            return agent.greedy_step(memo, obs, hp)
-
-        def step(carry, _):
-            obs, env_state, alive, memo = carry
-            a, memo = policy(memo, obs)
-            a = jnp.clip(a, -env_p.a_max, env_p.a_max)
-            obs_next, env_state_next, r, _, info = env.step(key, env_state, a, env_p)
-            terminal = info.get("terminal", jnp.zeros((), bool))
-            # after a terminal state the trial is over: hold the state, no reward
-            obs_next = jnp.where(alive, obs_next, obs)
-            env_state = jax.tree.map(
-                lambda new, old: jnp.where(alive, new, old), env_state_next, env_state
-            )
-            out = (obs_next, jnp.where(alive, a, 0.0), jnp.where(alive, r, 0.0))
-            return (obs_next, env_state, alive & ~terminal, memo), out
-
-        memo = None if agent.greedy_step is None else agent_state
-        carry = (obs, env_state, jnp.ones((), bool), memo)
-        _, (s, a, r) = jax.lax.scan(step, carry, None, length=steps)
-        return jnp.concatenate([obs[None], s]), a, r
-
-    return rollout
-
-
-def with_greedy_test(env, agent: Agent, static: dict[str, Any]) -> Callable:
-    """The trial of ``make_trial``; with ``static["greedy_test"]`` followed by a trial of the
-    greedy policy just learned, which changes nothing (its return is the third output, else
-    None): the learning curve of the policy itself, without the exploration, as [6] and public
-    MLAC code report it. It starts from the trial's start state (the paper's systems: the
-    manipulator's corner ``index % 4``); an environment with random starts (``test_starts``,
-    envs/from_gymnax.py) plays it from that many fixed random starts instead (``start_keys``,
-    the same after every trial, for every seed and as the rejax baselines'), and returns their
-    mean."""
-    learn = make_trial(env, agent, static["env.steps"])
-    test = static.get("greedy_test", False)
-    rollout = make_rollout(env, agent, static["env.steps"]) if test else None
-    starts = getattr(env, "test_starts", 1)
-
-    def greedy_return(agent_state, key, index, hp):
-        if starts == 1:  # from the learning trial's start: its reset key (make_trial)
-            return jnp.sum(rollout(agent_state, hp, index, jax.random.split(key, 3)[0])[2])
-        keys = start_keys(starts)
-        rewards = jax.vmap(rollout, in_axes=(None, None, None, 0))(agent_state, hp, index, keys)[2]
-        return jnp.mean(jnp.sum(rewards, axis=-1))
-
-    def trial(agent_state, key, index, hp):
-        agent_state, (ret, terminated) = learn(agent_state, key, index, hp)
-        if not test:
-            return agent_state, (ret, terminated, None)
-        return agent_state, (ret, terminated, greedy_return(agent_state, key, index, hp))
-
-    return trial
+from vgbp_jax import agents, config, envs, executables, loop
+from vgbp_jax.agents.base import Agent
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,15 +60,15 @@ class Program:
     fn: Callable  # jitted (seeds[R], hp[R, ...]) -> (returns[R, trials], terminated[R, trials],
     #               greedy-test returns[R, trials] or None, nonfinite[R, trials] (after each
     #               trial, the first non-finite part of the agent state or -1: see
-    #               ``first_nonfinite``), final agent states), for the runs of one device
+    #               ``first_nonfinite``), final agent states), for the runs of one share
     devices: tuple = ()  # the devices that share the runs (empty: the default device)
-    # For a run with progress reports, the same computation in pieces (see ``run_batch``):
+    # For a run with progress reports, the same computation in segments (see ``run_batch``):
     start: Callable | None = None  # jitted (seeds, hp) -> (initial agent states, trial keys)
-    chunk: Callable | None = None  # jitted (states, trial keys, hp, first) -> (returns[R, c],
-    #               terminated[R, c], greedy-test returns or None, nonfinite[R, c], states)
-    #               for trials first .. first + c - 1
-    on_trial: Callable[[int, int], None] | None = None  # (trials done, trials) after each chunk
-    progress_chunk: int = 1  # trials per chunk
+    segment: Callable | None = None  # jitted (states, trial keys, hp, first) -> (returns[R, s],
+    #               terminated[R, s], greedy-test returns or None, nonfinite[R, s], states)
+    #               for trials first .. first + s - 1
+    on_trial: Callable[[int, int], None] | None = None  # (trials done, trials) after a segment
+    segment_trials: int = 1  # trials per segment
 
     def place(self, tree):
         """Put inputs on the program's first device (the default device if none was chosen)."""
@@ -193,6 +81,15 @@ class Program:
     @property
     def steps(self) -> int:
         return self.static["env.steps"]
+
+    @property
+    def device_count(self) -> int:
+        """The devices its runs are shared over (one share each)."""
+        return max(len(self.devices), 1)
+
+    @property
+    def micro_batch(self) -> int:
+        return self.static.get("micro_batch", 0)
 
 
 def _float_leaves(state) -> list:
@@ -231,19 +128,6 @@ def _key_name(key) -> str:
     return str(key)
 
 
-def in_micro_batches(f: Callable, micro: int, *args: Any) -> Any:
-    """``f(*args, group)`` over the runs (the leading axis of every leaf of ``args``) in groups of
-    ``micro`` runs, one group after another with ``lax.map`` (``micro`` 0, or no more runs than
-    that: all at once, group 0). The number of runs must be a multiple of ``micro``."""
-    n = jax.tree.leaves(args)[0].shape[0]
-    if not micro or n <= micro:
-        return f(*args, 0)
-    groups = n // micro
-    split = lambda x: x.reshape((groups, micro, *x.shape[1:]))  # noqa: E731
-    out = jax.lax.map(lambda xs: f(*xs[0], xs[1]), (jax.tree.map(split, args), jnp.arange(groups)))
-    return jax.tree.map(lambda x: x.reshape((n, *x.shape[2:])), out)
-
-
 def build(
     static: dict[str, Any],
     on_trial: Callable[[Any, Any], None] | None = None,
@@ -251,7 +135,7 @@ def build(
 ) -> Program:
     """Build the jitted program for ``static`` settings. ``on_trial(done, total)`` is called on the
     host with the trials done and to do (for progress): ``run_batch`` then runs the trials in
-    chunks (``progress_chunk``), one dispatch each, and reports after each chunk. None of the
+    segments (``segment_trials``), one dispatch each, and reports after each segment. None of the
     programs holds a host callback, so all of them can be kept compiled (JAX's cache and the
     store of compiled programs keep no program with a callback).
 
@@ -270,15 +154,16 @@ def build(
     compiles its two-partition program with different rounding, so results would depend on the
     device count; measured.)
     """
+
     env, _ = envs.make(static["env.name"])
     agent = agents.make(static, env)
     trials = static["trials"]
     micro = static.get("micro_batch", 0)
-    trial = jax.vmap(with_greedy_test(env, agent, static), in_axes=(0, 0, None, 0))
+    trial = jax.vmap(loop.with_greedy_test(env, agent, static), in_axes=(0, 0, None, 0))
 
     def begin(seeds, hp):
         """The runs' initial agent states and their trial keys, (trials, R, key) ."""
-        keys = run_keys(seeds)
+        keys = loop.run_keys(seeds)
         k_init, k_trials = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
         state = jax.vmap(agent.init)(k_init, hp)
         trial_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, trials))(k_trials), 1, 0)
@@ -302,24 +187,24 @@ def build(
         return trials_of(state, jnp.arange(trials), trial_keys, hp)
 
     def program(seeds, hp):
-        return in_micro_batches(batch, micro, seeds, hp)
+        return loop.in_micro_batches(batch, micro, seeds, hp)
 
     def start(seeds, hp):
         def one(seeds, hp, group):
             state, trial_keys = begin(seeds, hp)
             return state, jnp.moveaxis(trial_keys, 0, 1)  # run axis first, for the shares
 
-        return in_micro_batches(one, micro, seeds, hp)
+        return loop.in_micro_batches(one, micro, seeds, hp)
 
-    count = progress_chunk(trials)  # read once: the chunk program and its dispatches agree
+    per_segment = segment_trials(trials)  # read once: the segment program and its dispatches agree
 
-    def chunk(state, trial_keys, hp, first):
+    def segment(state, trial_keys, hp, first):
         def one(state, trial_keys, hp, group):
-            keys = jax.lax.dynamic_slice_in_dim(trial_keys, first, count, axis=1)
-            indices = first + jnp.arange(count)
+            keys = jax.lax.dynamic_slice_in_dim(trial_keys, first, per_segment, axis=1)
+            indices = first + jnp.arange(per_segment)
             return trials_of(state, indices, jnp.moveaxis(keys, 1, 0), hp)
 
-        return in_micro_batches(one, micro, state, trial_keys, hp)
+        return loop.in_micro_batches(one, micro, state, trial_keys, hp)
 
     # This process's own devices: under the multi-process runtime (vgbp_jax.distributed)
     # ``jax.devices()`` also lists the other processes' devices, which it cannot run on.
@@ -331,21 +216,99 @@ def build(
         jax.jit(program),
         chosen,
         jax.jit(start),
-        jax.jit(chunk),
+        jax.jit(segment),
         on_trial,
-        count,
+        per_segment,
     )
 
 
 PROGRESS_REPORTS = 20  # about how many progress reports a run gives
 
 
-def progress_chunk(trials: int) -> int:
-    """Trials per dispatch of a run with progress reports: the largest divisor of ``trials`` no
-    larger than trials / PROGRESS_REPORTS (1 for short runs), so every chunk has one shape and
+def segment_trials(trials: int) -> int:
+    """Trials per segment of a run with progress reports: the largest divisor of ``trials`` no
+    larger than trials / PROGRESS_REPORTS (1 for short runs), so every segment has one shape and
     is one compiled program."""
     most = max(1, trials // PROGRESS_REPORTS)
     return max(d for d in range(1, most + 1) if trials % d == 0)
+
+
+def ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def round_up(n: int, multiple: int) -> int:
+    """The smallest multiple of ``multiple`` that is at least ``n``."""
+    return ceil_div(n, multiple) * multiple
+
+
+def call_unit(devices: int, micro_batch: int) -> int:
+    """The fewest runs of one call: a micro-batch on every device (a run without micro-batches)."""
+    return devices * max(micro_batch, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """How one program's runs go (see the module's words): chunks of ``runs`` runs, one call each,
+    every chunk padded to ``padded`` runs (whole micro-batches on every device), cut into one
+    share of ``share`` runs per device."""
+
+    devices: int
+    micro_batch: int  # 0: a share is computed at once
+    runs: int  # runs per chunk, a multiple of the devices
+
+    @property
+    def unit(self) -> int:
+        return call_unit(self.devices, self.micro_batch)
+
+    @property
+    def padded(self) -> int:
+        """The runs of one call: ``runs`` padded to whole micro-batches on every device."""
+        return round_up(self.runs, self.unit)
+
+    @property
+    def share(self) -> int:
+        """The runs of one device in one call."""
+        return self.padded // self.devices
+
+    def chunks(self, n: int) -> int:
+        """How many chunks ``n`` runs make."""
+        return ceil_div(n, self.runs)
+
+    @classmethod
+    def one_chunk(cls, prog: Program, n: int) -> Layout:
+        """``n`` runs as one chunk of ``prog`` (``run``, a plain ``run_batch``)."""
+        return cls(prog.device_count, prog.micro_batch, round_up(n, prog.device_count))
+
+    @classmethod
+    def of_run(cls, prog: Program, cfg: dict[str, Any], memory_gb: float) -> Layout:
+        """The seeds of ``vgbp run``: all in one chunk whenever they fit in ``memory_gb`` (the
+        paper's 20 do), else as few chunks as fit, of equal sizes in whole units (little
+        padding)."""
+        unit = call_unit(prog.device_count, prog.micro_batch)
+        runs = cfg["seeds"]
+        # No more seeds than one unit (the paper's 20 on two cores) need no estimate, which
+        # traces the agent (0.14 s).
+        if runs > unit:
+            most = max(unit, budget_runs(prog, cfg, memory_gb) // unit * unit)
+            runs = min(runs, round_up(ceil_div(runs, ceil_div(runs, most)), unit))
+        return cls(prog.device_count, prog.micro_batch, round_up(runs, prog.device_count))
+
+    @classmethod
+    def of_sweep(
+        cls,
+        prog: Program,
+        cfg: dict[str, Any],
+        runs: int,
+        memory_gb: float,
+        micro_batches: int | None = None,
+    ) -> Layout:
+        """The ``runs`` of one program of a sweep: chunks as large as ``memory_gb`` holds, and
+        with micro-batches at most ``micro_batches`` of them per device."""
+        runs = min(runs, budget_runs(prog, cfg, memory_gb))
+        if micro_batches and prog.micro_batch:
+            runs = min(runs, micro_batches * call_unit(prog.device_count, prog.micro_batch))
+        return cls(prog.device_count, prog.micro_batch, round_up(runs, prog.device_count))
 
 
 class Evaluation(NamedTuple):
@@ -367,15 +330,15 @@ POLICY_GRID = 61  # points per axis of a policy map
 
 
 def evaluate(
-    prog: Program, state: Any, hp: Any, pad_to: int | None = None, cache: dict | None = None
+    prog: Program, state: Any, hp: Any, layout: Layout | None = None, cache: dict | None = None
 ) -> Evaluation:
-    """Greedy policy map and greedy trajectories of every run's agent ``state``. ``pad_to``: as
+    """Greedy policy map and greedy trajectories of every run's agent ``state``. ``layout``: as
     for ``run_batch``; ``cache``: a dict that keeps the compiled evaluation for later calls with
     the same shapes (the chunks of a ``RunPlan``: one compilation even without the store)."""
     env, agent, steps = prog.env, prog.agent, prog.steps
     starts = getattr(env, "start_states", 1)
 
-    rollout = make_rollout(env, agent, steps)
+    rollout = loop.make_rollout(env, agent, steps)
 
     bounds = getattr(env, "map_bounds", None)
     grid = None
@@ -393,30 +356,29 @@ def evaluate(
         each_start = jax.vmap(rollout, in_axes=(None, None, 0, 0))
         index = jnp.arange(starts)
         s, a, r = jax.vmap(each_start, in_axes=(0, 0, None, None))(
-            state, hp, index, start_keys(starts)
+            state, hp, index, loop.start_keys(starts)
         )
         pol = jax.vmap(policy_map)(state, hp) if grid is not None else None
         return pol, s, a, r
 
     def fn(state, hp):
-        return in_micro_batches(evaluate_batch, prog.static.get("micro_batch", 0), state, hp)
+        return loop.in_micro_batches(evaluate_batch, prog.micro_batch, state, hp)
 
     # In the run's micro-batches and split over its devices like the run itself (the policy maps
     # are 3,721 k-NN queries a run), so a seed's evaluation does not depend on what runs beside it
     # or on the device count; padding runs are dropped again.
     n = len(jax.tree.leaves(hp)[0])
-    parts = _shares(prog, (state, hp), n, pad_to)
+    shares = _shares(prog, layout or Layout.one_chunk(prog, n), (state, hp))
     # No host callback inside, so it is kept in the store.
     recipe = program_recipe("evaluate", prog.static)
-    shapes = str(jax.tree.map(lambda x: (x.shape, x.dtype), parts))
+    shapes = str(jax.tree.map(lambda x: (x.shape, x.dtype), shares))
     if cache is None or cache.get("shapes") != shapes:
-        executables_ = _compile_each(jax.jit(fn), parts, recipe)
+        compiled = _compile_each(jax.jit(fn), shares, recipe)
         if cache is not None:
-            cache.update(shapes=shapes, executables=executables_)
+            cache.update(shapes=shapes, compiled=compiled)
     else:
-        executables_ = cache["executables"]
-    outs = _execute(executables_, parts)
-    pol, s, a, r = (None if o is None else o[:n] for o in _gather(outs))
+        compiled = cache["compiled"]
+    pol, s, a, r = (None if o is None else o[:n] for o in _gather(_execute(compiled, shares)))
     return Evaluation(pol, grid, s, a, r)
 
 
@@ -455,9 +417,9 @@ def _devices(cfg: dict[str, Any]) -> int:
         )
     micro = cfg.get("micro_batch", 0)
     if not cfg["devices"]:  # auto: no more devices than there are micro-batches
-        want = max(1, min(want, -(-cfg["seeds"] // (micro or 1))))
+        want = max(1, min(want, ceil_div(cfg["seeds"], micro or 1)))
     limit = config.lapack_batch_limit(cfg)
-    together = micro or -(-cfg["seeds"] // want)  # runs computed at once on a device
+    together = micro or ceil_div(cfg["seeds"], want)  # runs computed at once on a device
     if want > 1 and limit is not None and together > limit:  # see config.LAPACK_TASK_FLOPS
         if cfg["devices"]:
             raise config.ConfigError(config.lapack_problem(cfg, together, limit))
@@ -486,7 +448,7 @@ def check_memory(cfg: dict[str, Any], devices: int) -> None:
     """Refuse a run whose smallest call cannot fit in the machine: every device computes at least
     one micro-batch (padded: 2 seeds with micro_batch = 1000000 are a million runs), whatever the
     memory budget (which only cuts larger batches into chunks of such units)."""
-    unit = devices * max(cfg.get("micro_batch", 0), 1)
+    unit = call_unit(devices, cfg.get("micro_batch", 0))
     itemsize = np.dtype(jnp.result_type(float)).itemsize
     need = unit * MEMORY_FACTOR * state_floats_at_least(cfg) * itemsize
     if need > physical_memory():
@@ -513,7 +475,7 @@ DEFAULT_MEMORY_GB = 4.0  # what one call of a program may hold: a chunk of runs 
 MEMORY_FACTOR = 4.0
 
 
-def chunk_runs(prog: Program, cfg: dict[str, Any], memory_gb: float) -> int:
+def budget_runs(prog: Program, cfg: dict[str, Any], memory_gb: float) -> int:
     """How many runs one call of ``prog`` may hold within the memory budget (at least one)."""
     hp = batch_hp(cfg, 1)
     state = jax.eval_shape(
@@ -550,51 +512,52 @@ def _take(tree, rows: slice):
 
 
 def program_recipe(kind: str, static: dict[str, Any]) -> str:
-    """What built program ``kind`` ("run", "run-start", "run-chunk" or "evaluate") from ``static``
-    settings, for the store of compiled programs (``executables``)."""
+    """What built program ``kind`` ("run", "run-start", "run-chunk": a segment, or "evaluate")
+    from ``static`` settings, for the store of compiled programs (``executables``)."""
     return json.dumps({"program": kind, "static": static}, sort_keys=True, default=str)
 
 
-def _compile_each(fn: Callable, parts: list, recipe: str | None = None) -> list:
+def _compile_each(fn: Callable, shares: list, recipe: str | None = None) -> list:
     """One executable of the jitted ``fn`` per device share, from the store of compiled programs
     when it has it (``recipe``: see ``executables.compile_all``)."""
-    return executables.compile_all(fn, parts, recipe)
+    return executables.compile_all(fn, shares, recipe)
 
 
-def _shares(prog: Program, args: Any, n: int, total: int | None = None) -> list:
-    """``args`` (pytrees with a leading run axis of ``n``) padded with copies of the last run to
-    ``total`` (default: ``n``) rounded up to a multiple of the devices times the micro-batch,
-    split into one equal share per device and put there (the default device for a program on no
-    chosen devices)."""
-    devices = max(len(prog.devices), 1)
-    total = max(n, total or 0)
-    total += (-total) % (devices * max(prog.static.get("micro_batch", 0), 1))
-    if total > n:
+def _shares(prog: Program, layout: Layout, args: Any) -> list:
+    """``args`` (pytrees with a leading run axis: a chunk's runs) padded with copies of the last
+    run to ``layout.padded`` runs, cut into one share per device and put there (the default device
+    for a program on no chosen devices)."""
+    n = len(jax.tree.leaves(args)[0])
+    if n > layout.runs:
+        raise ValueError(f"{n} runs in a chunk of at most {layout.runs}")
+    if layout.padded > n:
+        copies = layout.padded - n
         args = jax.tree.map(
-            lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], total - n, axis=0)]), args
+            lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], copies, axis=0)]), args
         )
-    share = total // devices
-    parts = [_take(args, slice(i * share, (i + 1) * share)) for i in range(devices)]
+    size = layout.share
+    shares = [_take(args, slice(i * size, (i + 1) * size)) for i in range(layout.devices)]
     # Put on the devices here, in the caller's thread, not in the dispatch threads of _execute:
     # JAX's settings made with context managers (``jax.enable_x64``) hold for their thread only,
     # and a float64 input converted in a thread without them became float32 (an argument type
     # error; found by the x64 test).
     targets = prog.devices or (None,)
-    return [jax.device_put(part, d) for part, d in zip(parts, targets, strict=True)]
+    return [jax.device_put(share, d) for share, d in zip(shares, targets, strict=True)]
 
 
-def _execute(executables: list, parts: list) -> list:
-    """Dispatch every device's share at once, then wait for all of them.
+def _execute(compiled: list, shares: list) -> list:
+    """Dispatch every device's share at once (``compiled``: one executable per share), then wait
+    for all of them.
 
     Each dispatch runs in a thread of its own, for programs with a host callback (the project
-    builds none since the progress bar went between chunks; a ``jax.debug.print`` while
+    builds none since the progress bar went between segments; a ``jax.debug.print`` while
     debugging is one): such a program returns from its dispatch only once it has run, so
     dispatched one after the other, two devices ran one after the other (measured: 4.7 s against
     2.4 s for 20 seeds x 50 trials), and the main thread, blocked inside the call, heard Ctrl-C
     only at the end. It polls instead."""
-    pool = concurrent.futures.ThreadPoolExecutor(len(executables))
+    pool = concurrent.futures.ThreadPoolExecutor(len(compiled))
     try:
-        futures = [pool.submit(exe, *part) for exe, part in zip(executables, parts, strict=True)]
+        futures = [pool.submit(exe, *share) for exe, share in zip(compiled, shares, strict=True)]
         while not all(f.done() for f in futures):
             time.sleep(0.05)
         outs = [f.result() for f in futures]
@@ -606,69 +569,73 @@ def _execute(executables: list, parts: list) -> list:
     return outs
 
 
-CHUNKS_AHEAD = 2  # chunks dispatched beyond the one being waited for
+SEGMENTS_AHEAD = 2  # segments dispatched beyond the one being waited for
 
 
-def _run_in_chunks(prog: Program, parts: list, on_compiled, compiled) -> tuple:
-    """``prog.fn``'s computation as ``prog.start`` and then ``prog.chunk`` for each chunk of
-    trials, so that ``prog.on_trial`` can report progress between chunks. Each chunk's trials are
-    computed by the same trial code from the same state and keys as in ``prog.fn`` (the results
-    are the same, bitwise: tested). Chunks are dispatched asynchronously (none of these programs
-    has a host callback), a few ahead of the one the main thread waits for: the devices never
-    wait for the host, and the main thread only polls, so Ctrl-C is heard at once (a dispatch
-    far ahead blocks inside XLA once its queue of launches is full). Returns (the compiled
-    programs, the time the run started, the outputs)."""
-    trials, count = prog.trials, prog.progress_chunk
-    devices = [executables.device_of(part) for part in parts]
+def _run_in_segments(prog: Program, shares: list, on_compiled, compiled) -> tuple:
+    """``prog.fn``'s computation as ``prog.start`` and then ``prog.segment`` for each segment of
+    trials, so that ``prog.on_trial`` can report progress between segments. Each segment's trials
+    are computed by the same trial code from the same state and keys as in ``prog.fn`` (the
+    results are the same, bitwise: tested). Segments are dispatched asynchronously (none of these
+    programs has a host callback), a few ahead of the one the main thread waits for: the devices
+    never wait for the host, and the main thread only polls, so Ctrl-C is heard at once (a
+    dispatch far ahead blocks inside XLA once its queue of launches is full). Returns (the
+    compiled programs, the time the run started, the outputs)."""
+    trials, per_segment = prog.trials, prog.segment_trials
+    devices = [executables.device_of(share) for share in shares]
 
-    def firsts(c: int) -> list:  # the first trial of chunk c, on each device
-        return [jax.device_put(np.int32(c * count), d) for d in devices]
+    def firsts(k: int) -> list:  # the first trial of segment k, on each device
+        return [jax.device_put(np.int32(k * per_segment), d) for d in devices]
 
     begun = None
     if compiled is None:
-        starts = _compile_each(prog.start, parts, program_recipe("run-start", prog.static))
-        begun = _execute(starts, parts)  # the chunk program is lowered for these states
-        args = [(*b, part[1], f) for b, part, f in zip(begun, parts, firsts(0), strict=True)]
-        recipe = program_recipe("run-chunk", {**prog.static, "progress_chunk": count})
-        compiled = (starts, _compile_each(prog.chunk, args, recipe))
-    starts, chunks = compiled
+        starts = _compile_each(prog.start, shares, program_recipe("run-start", prog.static))
+        begun = _execute(starts, shares)  # the segment program is lowered for these states
+        args = [(*b, share[1], f) for b, share, f in zip(begun, shares, firsts(0), strict=True)]
+        # "run-chunk" and "progress_chunk": the store's names of the segment program (kept, so
+        # that the programs compiled by earlier versions are still found)
+        recipe = program_recipe("run-chunk", {**prog.static, "progress_chunk": per_segment})
+        compiled = (starts, _compile_each(prog.segment, args, recipe))
+    starts, segments = compiled
     if on_compiled is not None:
         on_compiled()
     t1 = time.perf_counter()
     if begun is None:
-        begun = _execute(starts, parts)
+        begun = _execute(starts, shares)
     states, keys = [b[0] for b in begun], [b[1] for b in begun]
-    pieces: list = []  # per chunk: per device (returns, terminated, greedy-test returns or None,
-    #                    nonfinite)
-    reported = 0  # chunks whose results have arrived
+    pieces: list = []  # per segment: per device (returns, terminated, greedy-test returns or
+    #                    None, nonfinite)
+    reported = 0  # segments whose results have arrived
 
-    def report_until(done_chunks: int) -> None:
+    def report_until(done_segments: int) -> None:
         nonlocal reported
-        while reported < done_chunks:
+        while reported < done_segments:
             for leaf in jax.tree.leaves(pieces[reported]):
                 wait(leaf)
             reported += 1
-            prog.on_trial(reported * count, trials)
+            prog.on_trial(reported * per_segment, trials)
 
-    for c in range(trials // count):
-        report_until(c - CHUNKS_AHEAD)
+    for k in range(trials // per_segment):
+        report_until(k - SEGMENTS_AHEAD)
         outs = [
-            exe(state, k, part[1], f)
-            for exe, state, k, part, f in zip(chunks, states, keys, parts, firsts(c), strict=True)
+            exe(state, key, share[1], f)
+            for exe, state, key, share, f in zip(
+                segments, states, keys, shares, firsts(k), strict=True
+            )
         ]
         states = [out[-1] for out in outs]
         pieces.append([out[:-1] for out in outs])
     report_until(len(pieces))
 
-    def joined(d: int, i: int):  # output i of device d, its chunks joined along the trials
-        per_chunk = [p[d][i] for p in pieces]
-        if per_chunk[0] is None:
+    def joined(d: int, i: int):  # output i of device d, its segments joined along the trials
+        per_piece = [p[d][i] for p in pieces]
+        if per_piece[0] is None:
             return None
-        return np.concatenate([np.asarray(x) for x in per_chunk], axis=1)
+        return np.concatenate([np.asarray(x) for x in per_piece], axis=1)
 
     outs = [
         (*(joined(d, i) for i in range(4)), jax.tree.map(np.asarray, states[d]))
-        for d in range(len(parts))
+        for d in range(len(shares))
     ]
     return compiled, t1, outs
 
@@ -688,12 +655,12 @@ def run(
     on_trial: Callable[[int, int], None] | None = None,
     on_compiled: Callable[[], None] | None = None,
 ) -> RunResult:
-    """Run every seed of a validated configuration as one batch (``plan`` runs them in chunks
+    """Run every seed of a validated configuration as one chunk (``plan`` cuts them into chunks
     that fit a memory budget, as ``vgbp run`` does).
 
     ``on_trial(done, trials)`` is called on the host as the trials of every run progress (the run
-    then goes in chunks of trials, see ``run_batch``), ``on_compiled()`` once compilation is done
-    and the run starts.
+    then goes in segments of trials, see ``run_batch``), ``on_compiled()`` once compilation is
+    done and the run starts.
     ``cfg["devices"]`` devices share the seeds (0: as many as are available and useful).
     """
     static = config.static_settings(cfg)
@@ -702,12 +669,37 @@ def run(
     return run_batch(prog, seeds, batch_hp(cfg, len(seeds)), on_compiled)[0]
 
 
+def run_chunks(
+    prog: Program,
+    layout: Layout,
+    seeds: np.ndarray,
+    hp: dict,
+    chunks: Iterable,
+    on_compiled: Callable[[], None] | None = None,
+) -> Iterator[RunResult]:
+    """The chunk loop of ``vgbp run`` (``RunPlan``) and ``vgbp sweep``: each of ``chunks`` (the
+    rows of ``seeds`` and ``hp`` of one chunk) run by one call of ``prog``, one after another, as
+    a ``RunResult``. The first chunk compiles the program (or loads it: ``on_compiled()`` then),
+    the others reuse it: ``layout`` pads every chunk to one shape."""
+    compiled = None
+    for rows in chunks:
+        res, compiled = run_batch(
+            prog,
+            seeds[rows],
+            _take(hp, rows),
+            on_compiled if compiled is None else None,
+            compiled,
+            layout,
+        )
+        yield res
+
+
 @dataclasses.dataclass
 class RunPlan:
-    """The seeds of one configuration in chunks of runs that fit a memory budget (``plan``).
+    """The seeds of one configuration in chunks that fit a memory budget (``plan``).
 
     Iterating over ``results()`` runs the chunks one after another, each a ``RunResult``, in seed
-    order; the chunks share one compiled program (the last one is padded to ``size`` runs), and a
+    order; the chunks share one compiled program (the last one is padded: ``layout``), and a
     seed's numbers do not depend on its chunk (with micro-batches; ``micro_batch = 0`` computes
     every chunk as one batch, whose rounding depends on its size, see ``build``). The progress
     callback of ``plan`` counts the trials of all chunks: (trials done, trials x chunks)."""
@@ -715,32 +707,26 @@ class RunPlan:
     prog: Program
     seeds: np.ndarray
     hp: dict
-    size: int  # runs per chunk
+    layout: Layout
     chunk: int = 0  # the chunk being run (for the progress callback)
     _evaluation: dict = dataclasses.field(default_factory=dict)  # its compiled program
 
     def evaluate(self, res: RunResult) -> Evaluation:
-        """``evaluate`` of one chunk's result, padded to the chunk size: one program for all."""
-        return evaluate(res.program, res.final_state, res.hp, self.size, self._evaluation)
+        """``evaluate`` of one chunk's result, padded as the chunks are: one program for all."""
+        return evaluate(res.program, res.final_state, res.hp, self.layout, self._evaluation)
 
     @property
     def chunks(self) -> int:
-        return -(-len(self.seeds) // self.size)
+        return self.layout.chunks(len(self.seeds))
 
-    def results(self, on_compiled: Callable[[], None] | None = None):
-        compiled = None
+    def results(self, on_compiled: Callable[[], None] | None = None) -> Iterator[RunResult]:
+        return run_chunks(self.prog, self.layout, self.seeds, self.hp, self._rows(), on_compiled)
+
+    def _rows(self) -> Iterator[slice]:
+        """The rows of each chunk, noting which chunk runs (for the progress callback)."""
         for c in range(self.chunks):
             self.chunk = c
-            rows = slice(c * self.size, (c + 1) * self.size)
-            res, compiled = run_batch(
-                self.prog,
-                self.seeds[rows],
-                _take(self.hp, rows),
-                on_compiled if compiled is None else None,
-                compiled,
-                pad_to=self.size,
-            )
-            yield res
+            yield slice(c * self.layout.runs, (c + 1) * self.layout.runs)
 
 
 def plan(
@@ -749,7 +735,7 @@ def plan(
     memory_gb: float = DEFAULT_MEMORY_GB,
 ) -> RunPlan:
     """``run`` for any number of seeds: the runs in chunks of at most what ``memory_gb`` holds
-    (``chunk_runs``; every seed in one chunk whenever they fit, as the paper's 20 do)."""
+    (``Layout.of_run``; every seed in one chunk whenever they fit, as the paper's 20 do)."""
     static = config.static_settings(cfg)
     seeds = np.arange(cfg["seed"], cfg["seed"] + cfg["seeds"])
     runs = None  # the plan, made below; the program's callback sees its chunks
@@ -757,18 +743,8 @@ def plan(
     def report(done: int, total: int) -> None:
         on_trial(runs.chunk * total + done, runs.chunks * total)
 
-    devices = resolve_devices(cfg)
-    prog = build(static, report if on_trial is not None else None, devices)
-    # A chunk is whole micro-batches on every device, at least one each; so no more seeds than
-    # one such unit (the paper's 20 on two cores) need no estimate, which traces the agent (0.14 s).
-    unit = devices * max(static.get("micro_batch", 0), 1)
-    size = len(seeds)
-    if size > unit:
-        most = max(unit, chunk_runs(prog, cfg, memory_gb) // unit * unit)
-        chunks = -(-size // most)  # as few chunks as fit, of equal sizes: little padding
-        size = min(size, -(-size // chunks // unit) * unit)
-    size += (-size) % devices  # equal shares for the devices
-    runs = RunPlan(prog, seeds, batch_hp(cfg, len(seeds)), size)
+    prog = build(static, report if on_trial is not None else None, resolve_devices(cfg))
+    runs = RunPlan(prog, seeds, batch_hp(cfg, len(seeds)), Layout.of_run(prog, cfg, memory_gb))
     return runs
 
 
@@ -815,34 +791,34 @@ def run_batch(
     hp: dict,
     on_compiled: Callable[[], None] | None = None,
     compiled: Any = None,
-    pad_to: int | None = None,
+    layout: Layout | None = None,
 ) -> tuple[RunResult, Any]:
-    """Run ``prog`` on a batch of runs: seed indices (R,) and hyperparameters with a leading run
-    axis of R. Returns the result and the compiled executables, which a later call with the same
+    """Run ``prog`` on one chunk: seed indices (R,) and hyperparameters with a leading run axis
+    of R. Returns the result and the compiled executables, which a later call with the same
     shapes can pass back as ``compiled`` to skip compiling.
 
     Without ``prog.on_trial`` the whole run is one program per device (``prog.fn``). With it, the
-    run is ``prog.start`` and then ``prog.chunk`` for each chunk of ``prog.progress_chunk``
-    trials, with a report after each (``_run_in_chunks``): the same numbers, bitwise.
+    run is ``prog.start`` and then ``prog.segment`` for each segment of ``prog.segment_trials``
+    trials, with a report after each (``_run_in_segments``): the same numbers, bitwise.
 
-    The run axis is padded with copies of the last run to ``pad_to`` runs (a sweep's chunk size,
-    so that every chunk has one shape) and to a multiple of the device count times the
-    micro-batch; the copies' results are dropped. Each run depends on its own key and settings
-    only, so padding changes nothing else.
+    The runs are padded with copies of the last run to ``layout.padded`` runs (default: the R
+    runs as one chunk, ``Layout.one_chunk``), so that every chunk of a layout has one shape; the
+    copies' results are dropped. Each run depends on its own key and settings only, so padding
+    changes nothing else.
     """
     seeds = np.asarray(seeds).astype(np.uint32)
     n = len(seeds)
-    parts = _shares(prog, (seeds, hp), n, pad_to)
+    shares = _shares(prog, layout or Layout.one_chunk(prog, n), (seeds, hp))
     t0 = time.perf_counter()
     if prog.on_trial is None:
         if compiled is None:
-            compiled = _compile_each(prog.fn, parts, program_recipe("run", prog.static))
+            compiled = _compile_each(prog.fn, shares, program_recipe("run", prog.static))
         if on_compiled is not None:
             on_compiled()
         t1 = time.perf_counter()
-        outs = _execute(compiled, parts)
+        outs = _execute(compiled, shares)
     else:
-        compiled, t1, outs = _run_in_chunks(prog, parts, on_compiled, compiled)
+        compiled, t1, outs = _run_in_segments(prog, shares, on_compiled, compiled)
     t2 = time.perf_counter()
     # The results and final agent states on the host, without the padding runs: plain NumPy
     # pytrees whatever devices the run used.
@@ -891,14 +867,14 @@ def passive_returns(cfgs: list[dict[str, Any]]) -> list[float]:
 @functools.cache
 def _passive_program(name: str, steps: int) -> Callable:
     env, _ = envs.make(name)
-    rollout = make_rollout(env, _ZeroAction(env.action_dim), steps)
+    rollout = loop.make_rollout(env, _ZeroAction(env.action_dim), steps)
     n = getattr(env, "start_states", 1)
 
     def passive(env_p):
         def one(start, key):
             return rollout(None, {"env": env_p}, start, key)[2]
 
-        rewards = jax.vmap(one)(jnp.arange(n), start_keys(n))
+        rewards = jax.vmap(one)(jnp.arange(n), loop.start_keys(n))
         return jnp.mean(jnp.sum(rewards, axis=-1))
 
     return jax.jit(jax.vmap(passive))
