@@ -5,7 +5,7 @@ What is measured, and why:
 * **Every shipped experiment** (each ``sweeps/*.toml`` that is a single experiment: it has an
   ``algorithm`` key and validates as one) at 20 seeds: compile seconds (trace, lower and XLA compile
   of the one batched program), run seconds and seed-steps per second (seeds x trials x steps over
-  the run seconds), exactly as ``vgbp run`` measures them (``experiment.run``). The store of
+  the run seconds), exactly as ``vgbp run`` measures them (``runner.run``). The store of
   compiled programs is on, as for ``vgbp run`` (``--no-cache`` turns it off; JAX's own
   persistent cache stays off, see docs/caches.md); the ``cached`` column says whether a compile
   was a hit of the store, so a warm compile time is never mistaken for a cold one.
@@ -270,7 +270,7 @@ def _overrides(
 
 def _check_configs(names: list[str], plan: Plan) -> None:
     """Load every configuration the bench runs; a ConfigError (status 2) names the problem."""
-    from vgbp_jax import config, experiment
+    from vgbp_jax import config, runner
 
     cfgs = [config.load(name, _overrides(plan, plan.seeds, plan.trials)) for name in names]
     cfgs += [
@@ -279,7 +279,7 @@ def _check_configs(names: list[str], plan: Plan) -> None:
     ]
     cfgs.append(config.load(SCALED, _overrides(plan, plan.cache_seeds, plan.cache_trials)))
     for cfg in cfgs:
-        experiment.resolve_devices(cfg)  # more devices than there are
+        runner.resolve_devices(cfg)  # more devices than there are
 
 
 # --- measurements -------------------------------------------------------------------------------
@@ -313,21 +313,21 @@ def time_run(
     devices: int | None = None,
     evaluate: bool = False,
 ) -> dict[str, Any]:
-    """One ``experiment.run`` of ``name``: its timings as a JSON-ready dict. ``evaluate``: then
+    """One ``runner.run`` of ``name``: its timings as a JSON-ready dict. ``evaluate``: then
     evaluate the final policies, untimed, as ``vgbp run`` does (so that the store holds that
     program too)."""
-    from vgbp_jax import config, experiment
+    from vgbp_jax import config, runner
 
     cfg = config.load(name, _overrides(plan, seeds, trials, devices))
     with _cache_hits() as hits:
-        res = experiment.run(cfg)
+        res = runner.run(cfg)
     if evaluate:
-        experiment.evaluate(res.program, res.final_state, res.hp)
+        runner.evaluate(res.program, res.final_state, res.hp)
     return {
         "name": name,
         "seeds": cfg["seeds"],
         "trials": cfg["trials"],
-        "devices": experiment.resolve_devices(cfg),
+        "devices": runner.resolve_devices(cfg),
         "compile_seconds": res.compile_seconds,
         "compile_cache_hit": hits[0] > 0,
         "run_seconds": res.run_seconds,
@@ -347,14 +347,14 @@ def measure_scaling(
     plan: Plan, experiments: list[dict[str, Any]], say: Callable[[str], None]
 ) -> list[dict[str, Any]]:
     """VGBP-LSTD at every batch size; an experiment-table run of the same shape is reused."""
-    from vgbp_jax import config, experiment
+    from vgbp_jax import config, runner
 
     done = {(e["seeds"], e["trials"], e["devices"]): e for e in experiments if e["name"] == SCALED}
     devices = plan.scaling_devices  # None: plan.devices (see _overrides)
     rows = []
     for runs in plan.scaling_runs:
         cfg = config.load(SCALED, _overrides(plan, runs, plan.scaling_trials, devices))
-        row = done.get((runs, plan.scaling_trials, experiment.resolve_devices(cfg)))
+        row = done.get((runs, plan.scaling_trials, runner.resolve_devices(cfg)))
         if row is None:
             say(f"scaling: {runs} runs x {plan.scaling_trials} trials")
             row = time_run(SCALED, plan, runs, plan.scaling_trials, devices)
