@@ -507,7 +507,8 @@ class RunResult:
         return self.returns.size * self.program.steps / self.run_seconds
 
 
-def _take(tree, rows: slice):
+def _take(tree, rows):
+    """The rows ``rows`` (a slice or indices) of every leaf of ``tree``."""
     return jax.tree.map(lambda x: x[rows], tree)
 
 

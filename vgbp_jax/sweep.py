@@ -387,8 +387,8 @@ def layout(
         runs, cfg = len(pts) * sweep.seeds, pts[0].cfg
         devices = runner.resolve_devices({**cfg, "seeds": runs})
         prog = runner.build(config.static_settings(cfg), on_trial, devices)
-        most = SHARED_MICRO_BATCHES if shared else None
-        layout = runner.Layout.of_sweep(prog, cfg, runs, sweep.memory_gb, most)
+        at_most = SHARED_MICRO_BATCHES if shared else None  # micro-batches per device
+        layout = runner.Layout.of_sweep(prog, cfg, runs, sweep.memory_gb, at_most)
         groups.append(Group(g, pts, prog, layout))
     return groups
 
