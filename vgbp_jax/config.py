@@ -335,7 +335,7 @@ def static_part(cfg: dict[str, Any]) -> tuple:
 
 
 def static_settings(cfg: dict[str, Any]) -> dict[str, Any]:
-    """``static_part`` as the dict ``experiment.build`` takes (lists, not tuples)."""
+    """``static_part`` as the dict ``runner.build`` takes (lists, not tuples)."""
     return {k: list(v) if isinstance(v, tuple) else v for k, v in static_part(cfg)}
 
 

@@ -1,6 +1,6 @@
 """The agent interface of the generic experiment loop.
 
-An agent is four pure functions over its own state pytree; the loop in ``experiment.py`` owns the
+An agent is four pure functions over its own state pytree; the loop in ``loop.py`` owns the
 trials and steps, so no agent re-implements them.
 
 - ``init(key, hp) -> state``

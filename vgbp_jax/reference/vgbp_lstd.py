@@ -8,7 +8,7 @@ at [s_{k+1}, 0] for beta^P_a, eq. (42), exploration eq. (31) on steps k + 1 = 0,
 end of the trial theta = A^-1 b (eq. (39)). The return of a trial is the undiscounted sum of its
 rewards.
 
-These are the conventions of ``vgbp_jax.agents.vgbp`` and ``vgbp_jax.experiment``, so the two give
+These are the conventions of ``vgbp_jax.agents.vgbp`` and ``vgbp_jax.loop``, so the two give
 statistically comparable learning curves (not the same numbers: the noise streams differ).
 """
 
