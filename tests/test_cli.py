@@ -262,6 +262,7 @@ def test_rerun_needs_force(finished_run):
     assert new["returns_mean"] == old["returns_mean"]
 
 
+@pytest.mark.slow
 def test_the_compilation_cache_is_used_unless_disabled(tmp_path):
     """In fresh processes: JAX sets its cache up once per process."""
     import os
@@ -396,6 +397,7 @@ def test_greedy_test_is_saved_summarised_and_drawn(finished_run, tmp_path):
     ).stat().st_size
 
 
+@pytest.mark.slow
 def test_more_seeds_than_the_memory_budget_holds_run_in_chunks_with_the_same_numbers(tmp_path):
     """A budget that holds two runs: five seeds go in three chunks (the last one padded), with
     the progress bar, and every file holds bitwise what one batch of five gives."""

@@ -22,6 +22,8 @@ from clihelp import WITHOUT_EXTRA, run_main
 from vgbp_jax import config, deeprl, results
 from vgbp_jax.envs import gymnax as gx
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 TINY = {"seeds": 2, "trials": 3, "rejax.fill_buffer": 50, "rejax.batch_size": 16}
 
 

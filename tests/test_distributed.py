@@ -29,6 +29,9 @@ SMALL_CHUNKS = ["--memory-gb", "0.0004"]  # two runs per chunk: three chunks of 
 needs_two_cores = pytest.mark.skipif(
     len(distributed.cores()) < 2, reason="two processes of one core each need two cores"
 )
+
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 # Longer trials and more seeds: six chunks of about a second each, so a kill lands mid-way.
 LONGER = TINY.replace("seeds = 2", "seeds = 4").replace("trials = 4", "trials = 40")
 TIMING_KEYS = {"seed_steps_per_second"}  # of an index entry: the one that may differ

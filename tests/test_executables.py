@@ -25,6 +25,8 @@ from clihelp import vgbp_script
 
 from vgbp_jax import config, executables, loop, runner
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 NAME = "pendulum-vgbp-lstd"  # its LSTD update calls LAPACK
 TINY = {"seeds": 2, "trials": 2, "model.memory": 200, "model.neighbours": 10}
 

@@ -217,6 +217,7 @@ def test_host_devices_are_at_most_one_per_core(monkeypatch):
 @pytest.mark.parametrize(
     "extra", [["--devices", "2", "--set", "micro_batch=25"], ["--seeds", "100"]]
 )
+@pytest.mark.slow
 def test_the_found_hang_and_the_largest_batch_allowed_on_two_devices_finish(tmp_path, extra):
     """The found hang: 100 seeds with micro-batches off (now one device), and the largest batch
     still allowed on two devices (25 runs at once each): both finish in a fresh process."""

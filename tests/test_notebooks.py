@@ -11,6 +11,8 @@ import pytest
 
 from vgbp_jax import analysis
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 

@@ -42,6 +42,7 @@ def assert_non_trivial_png(path):
     assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
+@pytest.mark.slow
 def test_plot_writes_comparison_maps_and_trajectories(runs):
     base, dirs = runs
     out = base / "comparison.png"

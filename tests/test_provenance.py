@@ -115,6 +115,7 @@ def test_a_sweep_records_what_made_it_in_every_file(swept):
             assert set(identity["configs"]) == {str(i) for i in f["point"]}
 
 
+@pytest.mark.slow
 def test_a_float64_run_records_float64(tmp_path):
     code = textwrap.dedent(
         f"""

@@ -134,6 +134,7 @@ def first_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_the_same_command_twice_gives_identical_results(first_run, tmp_path):
     out = tmp_path / "second"
     rc, _, stderr = run_main([*CLI_RUN, "--out", str(out)])

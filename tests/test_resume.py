@@ -25,6 +25,8 @@ from sweephelp import TINY, chunk_files, nc_bytes, one_error_line
 
 from vgbp_jax import provenance, results
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 SMALL_CHUNKS = ["--memory-gb", "0.0004"]  # a few runs per chunk: several chunk files
 
 

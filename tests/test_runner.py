@@ -62,6 +62,7 @@ def test_seed_alone_equals_seed_in_batch(batch, seed):
     assert np.all(np.isfinite(alone.returns))
 
 
+@pytest.mark.slow
 def test_seed_alone_equals_seed_in_batch_x64():
     with jax.enable_x64(True):
         overrides = dict(trials=4)
@@ -105,6 +106,7 @@ def test_progress_counts_the_trials_of_every_micro_batch_together():
         ("manipulator-vgbp-lstd", {"seeds": 2, "env.steps": 20, "model.memory": 300}),
     ],
 )
+@pytest.mark.slow
 def test_a_run_with_progress_reports_computes_the_same_numbers(name, overrides, monkeypatch):
     """A run with progress reports runs its trials in segments, one dispatch each (more segments
     than are dispatched ahead): bitwise the same returns, terminations and final agents as the
@@ -158,6 +160,7 @@ def test_a_layout_pads_every_chunk_to_whole_micro_batches_on_every_device(monkey
     assert runner.Layout.of_sweep(prog, {}, 45, 1.0, micro_batches=1).runs == 20
 
 
+@pytest.mark.slow
 def test_a_seed_gives_the_same_numbers_alone_in_a_batch_and_on_two_devices():
     """The same seed gives the same numbers alone, in a batch of 20 or on several
     devices. Bitwise, thanks to the fixed micro-batch (runner.build)."""
@@ -244,6 +247,7 @@ GREEDY_CASES = [
 
 
 @pytest.mark.parametrize(("name", "overrides"), GREEDY_CASES, ids=[c[0] for c in GREEDY_CASES])
+@pytest.mark.slow
 def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
     name, overrides, monkeypatch
 ):
@@ -274,6 +278,7 @@ def test_greedy_test_learns_the_same_and_returns_the_greedy_trial_of_each_trial(
         np.testing.assert_array_equal(chunked.greedy_returns, tested.greedy_returns)
 
 
+@pytest.mark.slow
 def test_a_plan_runs_the_seeds_in_chunks_that_fit_its_budget(monkeypatch):
     """``plan``: every seed in one chunk when they fit; with a budget for one run, one chunk a
     seed, bitwise the same returns as one batch, and the progress counts the trials of all

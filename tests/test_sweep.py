@@ -196,6 +196,7 @@ def test_the_point_of_a_bad_value_is_named(tmp_path):
         sweeps.load(str(path))
 
 
+@pytest.mark.slow
 def test_two_devices_equal_one_in_a_subprocess(grid_file, tmp_path):
     """--devices 2 (two forced host devices) against --devices 1, under a timeout so that a hang
     fails fast instead of blocking the suite."""

@@ -5,6 +5,7 @@ reports the fraction of trials that ended outside the operating range."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import xarray as xr
 
 from vgbp_jax import config, results, runner
@@ -48,6 +49,7 @@ def test_terminal_fraction_counts_the_last_fifth():
     assert results.terminal_fraction(None) == 0.0
 
 
+@pytest.mark.slow
 def test_greedy_trajectories_stop_at_a_terminal_state():
     cfg = config.load("manipulator-vgbp-lstd", {**TINY, "trials": 2})
     res = runner.run(cfg)
@@ -68,6 +70,7 @@ def test_greedy_trajectories_stop_at_a_terminal_state():
     assert "policy" not in ds  # no map for a four-dimensional state
 
 
+@pytest.mark.slow
 def test_terminal_init_gives_known_terminal_states_a_low_value():
     """``critic.terminal_init``: V starts near -penalty just outside the range, near 0 inside."""
     import jax

@@ -158,6 +158,7 @@ def env_pendulum():
     return envs.make("pendulum")[0]
 
 
+@pytest.mark.slow
 def test_greedy_test_trial_carries_the_plan(x64):
     """A greedy test trial threads the planner's state (its warm start) from step to step: its
     actions are those of greedy_step chained, not of the stateless greedy, which restarts from

@@ -132,6 +132,7 @@ def test_an_exact_model_is_refused():
         config.load(NAME, {"model.kind": "exact"})
 
 
+@pytest.mark.slow
 def test_the_shipped_experiment_runs_and_records_the_greedy_return_over_random_starts(tmp_path):
     """The TOML as shipped, 2 seeds x 3 trials: the final policies are evaluated from the fixed
     set of 100 random starts (gymnax's reset with loop.start_keys, the same for both seeds),

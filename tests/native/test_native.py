@@ -126,6 +126,7 @@ def test_smallest_k_under_jit_and_vmap(rng):
 
 
 @compiled
+@pytest.mark.slow
 def test_derivatives_through_a_query_are_those_with_top_k(rng, monkeypatch):
     """Indices have no derivative: a query stays differentiable in q, exactly as with top_k."""
     x = rng.uniform(-3, 3, (200, 3)).astype(np.float32)
@@ -154,6 +155,7 @@ def test_bad_k_is_refused():
 
 
 @compiled
+@pytest.mark.slow
 def test_a_run_is_bitwise_the_same_with_top_k(monkeypatch):
     """The kernel changes nothing but the speed: every return and the final agents equal."""
     cfg = config.load("pendulum-vgbp-lstd", {"seeds": 2, "trials": 3})
