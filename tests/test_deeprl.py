@@ -143,7 +143,6 @@ def test_a_seed_is_the_same_alone_and_beside_other_seeds_and_points():
     assert not np.allclose(both["greedy"][0], both["greedy"][1])  # the rate matters
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["pendulum-td3", "pendulum-ppo"])
 def test_every_method_runs(name):
     res = deeprl.train([tiny(name)])

@@ -228,7 +228,6 @@ def children(pid: int) -> list[int]:
         return []
 
 
-@pytest.mark.slow
 @needs_two_cores
 def test_a_process_killed_mid_way_then_the_command_again_gives_the_same_numbers(longer, tmp_path):
     """SIGKILL to process 1 once the first chunk is written: the command ends with status 1 and

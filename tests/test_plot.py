@@ -14,6 +14,8 @@ from clihelp import run_main
 
 from vgbp_jax.reference import pendulum as ref_pendulum
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 RUNS = {
     "lstd": ["pendulum-vgbp-lstd", "--set", "model.memory=200", "--set", "model.neighbours=10"],
     "sarsa": ["pendulum-sarsa", "--set", "critic.rbf.counts=[8, 8]"],
@@ -42,7 +44,6 @@ def assert_non_trivial_png(path):
     assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
-@pytest.mark.slow
 def test_plot_writes_comparison_maps_and_trajectories(runs):
     base, dirs = runs
     out = base / "comparison.png"

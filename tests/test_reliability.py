@@ -744,6 +744,9 @@ def valid_overrides(draw) -> dict:
     if draw(st.booleans()):  # at most 20000 basis functions
         a = draw(st.integers(1, 10_000))
         overrides["critic.rbf.counts"] = [a, draw(st.integers(1, min(10_000, 20_000 // a)))]
+    if "seed" in overrides:  # the last seed index below the limit (else refused: test_provenance)
+        seeds = overrides.get("seeds", config.load(NAME)["seeds"])
+        overrides["seed"] = min(overrides["seed"], config.SEED_LIMIT - seeds)
     return overrides
 
 

@@ -214,7 +214,6 @@ def test_a_sweep_killed_at_a_random_moment_resumes_to_the_same_result(tiny, refe
     check_resumed(tiny, reference, out)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 def test_sweeps_killed_at_many_moments_resume_to_the_same_result(tiny, reference, tmp_path, seed):
     out = tmp_path / "out"

@@ -127,6 +127,7 @@ def test_a_run_with_progress_reports_computes_the_same_numbers(name, overrides, 
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_a_run_with_progress_reports_computes_the_same_numbers_x64(x64, monkeypatch):
     monkeypatch.setattr(runner, "PROGRESS_REPORTS", 2)  # segments of 2 trials of 4
     cfg = config.load("pendulum-vgbp-lstd", {**TINY, "trials": 4, "seeds": 2})

@@ -249,6 +249,7 @@ def run_sweep(path, text: str):
     return out
 
 
+@pytest.mark.slow
 def test_listed_points_with_their_own_base_write_a_table(tmp_path):
     """``[[sweep.points]]``: cells of a factorial, each with its own base experiment; every
     point of another static setting is its own program; table.md/.csv and comparison.png."""

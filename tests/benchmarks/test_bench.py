@@ -18,6 +18,8 @@ from vgbp_jax import cli
 
 bench = benchmark_module("bench")
 
+pytestmark = pytest.mark.slow  # integration: run by .ci/run and `pytest -m slow`, not by default
+
 NAME = "pendulum-vgbp-lstd"
 TINY_PLAN = bench.Plan(
     seeds=2,
@@ -66,7 +68,6 @@ def _positive(x) -> bool:
     return isinstance(x, int | float) and x > 0
 
 
-@pytest.mark.slow
 def test_json_has_the_keys_and_sane_numbers(tiny):
     _, report, _, _ = tiny
     for key in ("machine", "experiments", "reference", "speedup_vs_reference", "scaling", "cache"):
@@ -179,7 +180,6 @@ def test_quick_plan_is_smaller_than_the_full_one():
     assert bench.QUICK.seeds == bench.FULL.seeds == 20
 
 
-@pytest.mark.slow
 def test_quick_takes_the_tables_run_as_the_first_invocation(tmp_path, monkeypatch):
     """``--quick`` with the cache on: the experiment table's VGBP-LSTD run compiled into the
     cache, so one fresh process of its shape is the warm second invocation (it loads the stored
