@@ -1,4 +1,4 @@
-"""The straightforward baseline of the foundation issue's speed bar.
+"""The straightforward baseline of the speed comparison (docs/performance.md).
 
 VGBP-LSTD on the pendulum written the direct way: ``jit(vmap(run))`` over seeds, where ``run`` scans
 trials and steps, the RBF features are evaluated over all 400 centres (eqs. (24)-(25)), A and b get

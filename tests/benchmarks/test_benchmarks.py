@@ -82,8 +82,8 @@ def test_bench_short_experiment(benchmark):
 
 @pytest.mark.slow
 def test_paper_scale_vgbp_lstd_run():
-    """The main job, 20 seeds x 200 trials: the foundation issue's learning-quality bars that this
-    implementation meets (the convergence-trial bar it does not; see the README)."""
+    """The main job, 20 seeds x 200 trials: the learning-quality levels this implementation
+    reaches (README's results table)."""
     res = runner.run(config.load("pendulum-vgbp-lstd", {"devices": 0}))
     mean = res.returns.mean(axis=0)
     assert mean[0] <= -3000

@@ -123,8 +123,12 @@ void smallest_row(const T* x, int64_t n, int64_t k, int32_t* out,
   using K = decltype(order_key(T{}));
   scratch.resize(n);
   Candidate<T>* c = scratch.data();
-  const K bound = bound_for(x, n, k);
-  const int64_t m = collect(x, 0, n, bound, c, 0);
+  int64_t m = collect(x, 0, n, bound_for(x, n, k), c, 0);
+  // Fewer than k at or below the bound: the bound came out low. The group minima are float
+  // comparisons, and under denormals-are-zero (set in XLA's compute threads) a minimum of
+  // denormal entries is +0, which is none of them (hypothesis found it: k = 2 returned index 0
+  // twice). Then every entry is a candidate, which is exact whatever the bound.
+  if (m < k) m = collect(x, 0, n, std::numeric_limits<K>::max(), c, 0);
   if (m > k) std::nth_element(c, c + (k - 1), c + m);
   std::sort(c, c + k);
   for (int64_t j = 0; j < k; ++j) out[j] = c[j].index;
