@@ -199,7 +199,8 @@ def test_plan_settings_are_checked():
 @pytest.mark.slow
 def test_a_short_run_learns_and_tests_greedily(tmp_path):
     """``vgbp run pendulum-vgbp-plan`` end to end, small: finite returns of the learning and of
-    the greedy test trials, none better than the optimum's -749."""
+    the greedy test trials, none better than the optimum's -749, the greedy trajectory and no
+    policy map."""
     out = tmp_path / "run"
     argv = ["run", "pendulum-vgbp-plan", "--seeds", "2", "--trials", "3", "--out", str(out)]
     argv += ["--no-progress", "--set", "greedy_test=true", "--set", "plan.horizon=4"]
@@ -207,6 +208,8 @@ def test_a_short_run_learns_and_tests_greedily(tmp_path):
     assert rc == 0, err
     with xr.open_dataset(out / "results.nc") as ds:
         returns, greedy = ds["returns"].values, ds["greedy_test_returns"].values
+        # no policy map: a cold start at every state is not the warm-started policy it follows
+        assert "policy" not in ds and "greedy_states" in ds
     assert returns.shape == greedy.shape == (2, 3)
     assert np.isfinite(returns).all() and np.isfinite(greedy).all()
     assert returns.max() < -749 and greedy.max() < -749
