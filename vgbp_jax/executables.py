@@ -17,7 +17,7 @@ Each entry is one device's executable, serialised with the public
   installation recorded, or of its sources' names, sizes and times where it is a development
   checkout (``dependencies``); the Python version;
 * JAX's settings (x64, PRNG, precision, ...), ``XLA_FLAGS``, the backend, the device, the
-  processor (``machine``), and which k-NN selection the programs call (``native``).
+  processor (``machine``), and which k-NN selection and search the programs call (``native``).
 
 An entry is written whole (a temporary file renamed) with the sha256 of its content in its first
 line; the sha256 is checked before anything of the entry is unpickled or loaded, so a damaged

@@ -60,18 +60,22 @@ class ProcessModel(NamedTuple):
     linearise: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple]
 
 
-def process_model(static: dict[str, Any], env) -> ProcessModel:
+def process_model(static: dict[str, Any], env, search: bool = False) -> ProcessModel:
     """The LLR process model of Table II; or, with ``model.kind = "exact"`` (not in the paper, a
     diagnostic), the simulator's own one-step map: its local fit is the exact Jacobian of
     s_{k+1} - s_k (wrapped) at the query point, and nothing is stored. With it, VGBP-LSTD's
     20-seed pendulum run learned no faster (README): what limits its learning speed is the
-    critic, not the model."""
+    critic, not the model.
+
+    ``search``: the k-NN search by the compiled kernel's k-d tree of the memory
+    (``native.nearest``: the same neighbours), for the planner's hundreds of queries a step."""
     if static["model.kind"] == "exact":
         return exact_model(env)
     d, n_a = env.state_dim, env.action_dim
     state_periodic = jnp.asarray(env.periodic())
     # inputs (s, a), the action not an angle; outputs s_{k+1} - s_k
-    spec = memory_spec(static, "model", env.periodic() + (False,) * n_a, d)
+    rules = {"search": native.nearest} if search else {}
+    spec = memory_spec(static, "model", env.periodic() + (False,) * n_a, d, **rules)
 
     def init(hp):
         return llr.init(spec, hp["gamma"].dtype)

@@ -49,7 +49,8 @@ def make(static: dict[str, Any], env) -> Agent:
     n_a, horizon = env.action_dim, static["plan.horizon"]
     iterations = static["plan.iterations"]
     candidates, search_every = static["plan.candidates"], static["plan.search_every"]
-    critic, model = make_critic(static, env), process_model(static, env)
+    # (C + 1) H model queries a step: their k-NN searches by the compiled kernel's k-d tree
+    critic, model = make_critic(static, env), process_model(static, env, search=True)
 
     def problem(hp) -> ilqr.Problem:
         env_p, c = hp["env"], hp["plan"]

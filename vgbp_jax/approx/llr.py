@@ -81,6 +81,10 @@ class LLRSpec:
     robust_nearest: bool = False  # with extrapolate False: only the nearest sample is eligible
     refit: bool = False  # a new sample's neighbours take the local fit's outputs (``admit``)
     select: Callable[[Array, int], Array] = smallest_k  # the k-NN selection: smallest_k's indices
+    # The whole k-NN search in one call, ``search(x, valid, q, w, k=, periodic=, metric=,
+    # default=)``, with the indices of ``default`` (distance_key, then select): the compiled
+    # kernel's k-d tree (vgbp_jax.native.nearest); None: distance_key, then select.
+    search: Callable | None = None
 
     @property
     def inputs(self) -> int:
@@ -188,8 +192,16 @@ def offset_distance(
 def nearest(spec: LLRSpec, mem: LLRMemory, q: Float[Array, " n"], w: Float[Array, " n"]):
     """Indices of the K nearest valid samples and a 0/1 weight (0 for empty slots picked while the
     memory holds fewer than K samples)."""
-    d2 = jnp.where(mem.valid, distance_key(mem.x, q, w, spec.periodic, spec.metric), jnp.inf)
-    idx = spec.select(d2, spec.neighbours)
+
+    def full_search(x, valid, q, w):
+        d2 = jnp.where(valid, distance_key(x, q, w, spec.periodic, spec.metric), jnp.inf)
+        return spec.select(d2, spec.neighbours)
+
+    if spec.search is None:
+        idx = full_search(mem.x, mem.valid, q, w)
+    else:
+        kw = {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
+        idx = spec.search(mem.x, mem.valid, q, w, **kw, default=full_search)
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 

@@ -1,4 +1,5 @@
-"""A compiled k-NN selection for the LLR memories, with ``lax.top_k`` as its exact fallback.
+"""A compiled k-NN selection and search for the LLR memories, with the JAX path as their exact
+fallback.
 
 ``smallest_k(x, k)`` returns the indices of the k smallest entries of each row of ``x`` in the
 order of ``lax.top_k(-x, k)`` (ties by the lower index), so the two give bit for bit the same
@@ -8,7 +9,16 @@ step inside a ``lax.scan``, measured); in the profile of a VGBP-LSTD run the k-N
 from 23% of the time to 9%, and the whole warm command took a quarter less (README,
 Performance).
 
-The kernel is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
+``nearest(x, valid, q, w, ...)`` is the whole k-NN search of a memory in one call (llr.nearest's
+indices, bit for bit), for the planner (agents/plan.py), whose (C + 1) H model queries a step
+were four fifths of its time (measured): the library keeps a k-d tree of each memory it is asked
+about, patched for the few samples inserted since it was built, so a query reads a few hundred
+of the 2,500 samples (``smallest_k.cc``; with AVX-512, float32, K <= 64, at most 8 inputs;
+elsewhere the JAX path). Exactness rests on computing each key as XLA:CPU does (the same
+operations, fused multiply-adds where XLA fuses them); the library's self-test,
+tests/native/test_search.py and a planner run compared bitwise with the JAX path check it.
+
+The kernels are compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
 against the FFI headers that jaxlib ships, and kept in the user cache (``$VGBP_NATIVE_DIR``, else
 ``~/.cache/vgbp-jax/native``) under a name that hashes the source, the jaxlib version, the
 compiler and the processor, so a later start only loads it (a few milliseconds). Without a
@@ -60,7 +70,11 @@ _TARGETS = {
     np.dtype(np.float32): "vgbp_smallest_k_f32",
     np.dtype(np.float64): "vgbp_smallest_k_f64",
 }
-_FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]
+_SEARCH_TARGET = "vgbp_nearest_f32"
+# -march=native: the processor's vector units and fused multiply-add, as XLA:CPU uses them in the
+# distance keys (``nearest`` computes them the same way); -ffp-contract=off: no fused operation
+# where the source has none.
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w"]
 
 
 def _compiler() -> list[str] | None:
@@ -194,7 +208,7 @@ def _self_test(path: Path) -> None:
 def _register(path: Path) -> None:
     """Load the library and register its kernels with XLA."""
     lib = ctypes.cdll.LoadLibrary(str(path))
-    for name in _TARGETS.values():
+    for name in [*_TARGETS.values(), _SEARCH_TARGET]:
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
 
 
@@ -212,6 +226,40 @@ def check(path: str | os.PathLike) -> None:
         got = jax.jit(functools.partial(_kernel, k=k, target=_TARGETS[dtype]))(x)
         if not np.array_equal(np.asarray(got), np.asarray(jax.lax.top_k(-x, k)[1])):
             sys.exit(f"the k-NN kernel differs from lax.top_k (n = {n}, k = {k}, {dtype})")
+    check_search()
+
+
+def check_search() -> None:
+    """``nearest``'s kernel against the JAX path (llr.distance_key, then lax.top_k) on memories
+    with repeated inputs, angles, empty slots, near and far queries and a non-finite one; exits
+    with status 1 on any difference."""
+    from vgbp_jax.approx import llr
+
+    rng = np.random.default_rng(1)
+    periodic = (True, False, False, False)
+    for size, valid, k in [(300, 300, 20), (300, 120, 30), (2500, 2000, 30), (64, 10, 20)]:
+        x = np.stack(
+            [
+                rng.uniform(-np.pi, np.pi, size),
+                rng.integers(-3, 3, size),
+                *rng.normal(size=(2, size)),
+            ]
+        )
+        x[:, 1 : valid // 4] = x[:, :1]  # ties: repeated samples
+        mem = [jnp.asarray(x.astype(np.float32)), jnp.asarray(np.arange(size) < valid)]
+        w = jnp.asarray(np.array([1.0, 0.3, 1.0, 0.5], np.float32))
+        for q in [
+            x[:, 0],
+            x[:, 3] + 0.01,
+            np.array([3.1, 0.0, 0.5, 9.0]),
+            np.array([np.nan, 0, 0, 0]),
+        ]:
+            q = jnp.asarray(q.astype(np.float32))
+            d = llr.distance_key(mem[0], q, w, periodic, "euclidean")
+            want = jax.lax.top_k(-jnp.where(mem[1], d, jnp.inf), k)[1]
+            got = _search_kernel(*mem, q, w, k=k, periodic=periodic)
+            if not np.array_equal(np.asarray(got), np.asarray(want)):
+                sys.exit(f"the k-NN search kernel differs from the JAX path (N = {size}, k = {k})")
 
 
 @functools.cache
@@ -269,3 +317,40 @@ def smallest_k(x: jax.Array, k: int) -> jax.Array:
     # (not the default one), another gets top_k; XLA folds the unused branch away.
     kernel = functools.partial(_kernel, k=k, target=target)
     return jax.lax.platform_dependent(jax.lax.stop_gradient(x), cpu=kernel, default=top_k)
+
+
+def _search_kernel(x, valid, q, w, *, k: int, periodic):
+    """The kernel's search (registered for the CPU only)."""
+    call = jax.ffi.ffi_call(
+        _SEARCH_TARGET,
+        jax.ShapeDtypeStruct((k,), jnp.int32),
+        vmap_method="expand_dims",  # the kernel broadcasts a memory over the queries it serves
+    )
+    mask = np.int64(sum(1 << j for j, angle in enumerate(periodic) if angle))
+    return call(x, valid, w, q, periodic=mask)
+
+
+@functools.cache
+def fast_search() -> bool:
+    """Whether ``nearest`` runs the kernel's vectorised search (AVX-512 on this processor)."""
+    path = library()
+    return path is not None and bool(ctypes.cdll.LoadLibrary(str(path)).vgbp_nearest_fast())
+
+
+# What the kernel's search serves (its fixed-size buffers and unrolled loops); other memories get
+# ``default``: the manipulator's model (K = 80 of 5000) among them.
+SEARCH_K, SEARCH_INPUTS, SEARCH_SLOTS = 64, 8, 128
+
+
+def nearest(x, valid, q, w, *, k: int, periodic, metric: str, default):
+    """The indices of the ``k`` nearest valid samples to ``q`` of an LLR memory (inputs ``x``,
+    n x N, and ``valid``) under llr's ``metric`` with weights ``w`` (``periodic``: which inputs
+    are angles): ``default(x, valid, q, w)``'s, llr.nearest's distances and selection, computed
+    in one call by the kernel where it has its vectorised search (float32, the Euclidean metric,
+    at most 64 inputs; the same indices bit for bit), else by ``default``."""
+    usable = x.dtype == jnp.float32 and metric == "euclidean" and len(periodic) <= SEARCH_INPUTS
+    if not (usable and k <= SEARCH_K and x.shape[-1] >= SEARCH_SLOTS and fast_search()):
+        return default(x, valid, q, w)
+    kernel = functools.partial(_search_kernel, k=k, periodic=tuple(periodic))
+    args = [jax.lax.stop_gradient(a) for a in (x, valid, q, w)]
+    return jax.lax.platform_dependent(*args, cpu=kernel, default=default)
