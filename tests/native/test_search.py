@@ -81,12 +81,13 @@ def test_the_search_is_the_full_search_as_memories_fill_and_change(rng, n_in, sl
 
 @fast
 def test_a_memory_of_ties_and_non_finite_queries_are_the_full_searchs(rng):
-    """Many samples at one point (more tied at the K-th key than the fast path keeps), a
-    non-finite query, a zero weight, and K above 32 (the bisection's bound)."""
+    """Many samples at one point (more tied at the K-th key than the fast path keeps), samples
+    and a query that are not finite, a zero weight, and K above 32."""
     for k in (10, 40):
         kernel, full = searches(3, 300, k, (True, False, False))
         x = rng.normal(0, 1, (2, 3, 300)).astype(np.float32)
         x[0, :, :200] = x[0, :, :1]  # 200 copies of one sample
+        x[1, 1, 7], x[1, 2, 9] = np.inf, np.nan  # stored samples that are not finite
         valid = np.ones((2, 300), bool)
         q = queries(rng, x, valid, 6, 0.1)
         q[0, 1] = x[0, :, 0]  # exactly at the copies

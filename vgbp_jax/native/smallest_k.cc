@@ -404,6 +404,10 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
   std::vector<int32_t> order;
   for (int64_t i = 0; i < size; ++i)
     if (valid[i]) order.push_back(static_cast<int32_t>(i));
+  bool finite = true;  // a non-finite input has no box (its key may be NaN): no tree then
+  for (int64_t j = 0; j < n; ++j)
+    for (int32_t i : order) finite = finite && std::isfinite(x[j * size + i]);
+  if (!finite) order.clear();
   t.count = static_cast<int64_t>(order.size());
   t.start.clear();
   std::vector<std::pair<int64_t, int64_t>> todo = {{0, t.count}};  // depth first, leaves in order
@@ -411,7 +415,7 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
     const auto [a, b] = todo.back();
     todo.pop_back();
     if (b - a < 2 * k) {
-      t.start.push_back(static_cast<int32_t>(a));
+      if (b > a) t.start.push_back(static_cast<int32_t>(a));
       continue;
     }
     int64_t along = 0;
@@ -429,7 +433,7 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
     todo.push_back({mid, b});  // the lower half first
     todo.push_back({a, mid});
   }
-  t.leaves = static_cast<int64_t>(t.start.size());
+  t.leaves = static_cast<int64_t>(t.start.size());  // 0 (no sample, or a non-finite one): none
   t.start.push_back(static_cast<int32_t>(t.count));
   t.slots = order;
   t.position.assign(size, -1);
@@ -451,8 +455,6 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
       t.lo[j * padded + l] = lo, t.hi[j * padded + l] = hi;
     }
 }
-
-
 
 // The K-th smallest of the non-negative int32 keys[0 .. m) (m >= K): bisection of the key range,
 // each step a count over the keys, without a branch on the data.
