@@ -346,8 +346,9 @@ def nearest(x, valid, q, w, *, k: int, periodic, metric: str, default):
     """The indices of the ``k`` nearest valid samples to ``q`` of an LLR memory (inputs ``x``,
     n x N, and ``valid``) under llr's ``metric`` with weights ``w`` (``periodic``: which inputs
     are angles): ``default(x, valid, q, w)``'s, llr.nearest's distances and selection, computed
-    in one call by the kernel where it has its vectorised search (float32, the Euclidean metric,
-    at most 64 inputs; the same indices bit for bit), else by ``default``."""
+    in one call by the kernel where it has its vectorised search (AVX-512; float32, the Euclidean
+    metric, K <= 64, at most 8 inputs, 128 slots or more: the same indices bit for bit, measured
+    on the pendulum planner), else by ``default``."""
     usable = x.dtype == jnp.float32 and metric == "euclidean" and len(periodic) <= SEARCH_INPUTS
     if not (usable and k <= SEARCH_K and x.shape[-1] >= SEARCH_SLOTS and fast_search()):
         return default(x, valid, q, w)
