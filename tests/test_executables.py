@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import xarray as xr
 from clihelp import vgbp_script
+from runhelp import assert_same_run
 
 from vgbp_jax import config, executables, loop, runner
 
@@ -63,11 +64,6 @@ def counted_run(monkeypatch, cfg, **kwargs):
     return res, counts
 
 
-def same_results(a, b) -> bool:
-    leaves = zip(jax.tree.leaves(a.final_state), jax.tree.leaves(b.final_state), strict=True)
-    return np.array_equal(a.returns, b.returns) and all(np.array_equal(x, y) for x, y in leaves)
-
-
 @pytest.mark.parametrize("devices", [1, 2])
 def test_a_stored_program_loads_without_tracing_and_computes_the_same(store, monkeypatch, devices):
     cfg = config.load(NAME, {**TINY, "devices": devices})
@@ -76,7 +72,7 @@ def test_a_stored_program_loads_without_tracing_and_computes_the_same(store, mon
     assert len(entries(store)) == devices  # one entry per device
     second, counts = counted_run(monkeypatch, cfg)
     assert counts == {"hits": devices}  # loaded, not traced
-    assert same_results(first, second)
+    assert_same_run(first, second)
 
 
 def test_a_run_with_progress_reports_is_stored_too(store, monkeypatch):
@@ -90,8 +86,8 @@ def test_a_run_with_progress_reports_is_stored_too(store, monkeypatch):
     assert len(entries(store)) == 3  # the whole run, its start and its chunk of trials
     second, counts = counted_run(monkeypatch, cfg, on_trial=lambda done, total: None)
     assert counts == {"hits": 2}
-    assert same_results(plain, first)
-    assert same_results(first, second)
+    assert_same_run(plain, first)
+    assert_same_run(first, second)
 
 
 @pytest.mark.parametrize(
@@ -113,10 +109,10 @@ def test_a_damaged_entry_is_compiled_again_and_replaced(store, monkeypatch, caps
     assert counts == {"traces": 1}
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith("vgbp: warning: compiled-program store entry")
-    assert same_results(first, second)
+    assert_same_run(first, second)
     third, counts = counted_run(monkeypatch, cfg)  # the replaced entry loads
     assert counts == {"hits": 1}
-    assert same_results(first, third)
+    assert_same_run(first, third)
     assert capsys.readouterr().err == ""
 
 

@@ -9,6 +9,7 @@ import types
 import jax
 import numpy as np
 import pytest
+from runhelp import assert_same_run
 
 from vgbp_jax import config, runner
 
@@ -118,13 +119,7 @@ def test_a_run_with_progress_reports_computes_the_same_numbers(name, overrides, 
     plain = runner.run(cfg)
     chunked = runner.run(cfg, on_trial=lambda done, total: calls.append((done, total)))
     assert calls == [(2, 6), (4, 6), (6, 6)]
-    np.testing.assert_array_equal(plain.returns, chunked.returns)
-    np.testing.assert_array_equal(plain.terminated, chunked.terminated)
-    leaves = zip(
-        jax.tree.leaves(plain.final_state), jax.tree.leaves(chunked.final_state), strict=True
-    )
-    for a, b in leaves:
-        np.testing.assert_array_equal(a, b)
+    assert_same_run(plain, chunked)
 
 
 @pytest.mark.slow

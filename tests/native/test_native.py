@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from llrhelp import spec_of
+from runhelp import assert_same_run
 
 from vgbp_jax import config, executables, native, runner
 from vgbp_jax.approx import llr
@@ -164,11 +165,7 @@ def test_a_run_is_bitwise_the_same_with_top_k(monkeypatch):
     monkeypatch.setattr(native, "available", lambda: False)
     slow = runner.run(cfg)
     jax.clear_caches()
-    np.testing.assert_array_equal(fast.returns, slow.returns)
-    for a, b in zip(
-        jax.tree.leaves(fast.final_state), jax.tree.leaves(slow.final_state), strict=True
-    ):
-        np.testing.assert_array_equal(a, b)
+    assert_same_run(fast, slow)
 
 
 @compiled

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from llrhelp import spec_of
+from runhelp import assert_same_run
 
 from vgbp_jax import config, native, runner
 from vgbp_jax.approx import llr
@@ -123,8 +124,4 @@ def test_a_planner_run_is_bitwise_the_same_with_the_full_search(monkeypatch):
     monkeypatch.setattr(native, "fast_search", lambda: False)
     without = runner.run(cfg)
     jax.clear_caches()
-    np.testing.assert_array_equal(with_kernel.returns, without.returns)
-    for a, b in zip(
-        jax.tree.leaves(with_kernel.final_state), jax.tree.leaves(without.final_state), strict=True
-    ):
-        np.testing.assert_array_equal(a, b)
+    assert_same_run(with_kernel, without)
