@@ -602,6 +602,16 @@ bool nearest_tree(const Tree& t, const float* x, const bool* valid, const float*
 
 constexpr int64_t kTrees = 64;  // memories per thread: the micro-batches' runs, and more
 
+// The tree's search where there is a tree and it serves, else the full vectorised search; false
+// where neither applies (then nearest_all).
+template <int NI>
+bool search_fast(const Tree* tree, const float* x, const bool* valid, int64_t size,
+                 const float* q, const float* w, uint64_t periodic, int64_t k, int32_t* out,
+                 std::vector<int32_t>& keys, std::vector<int32_t>& picked) {
+  return (tree && nearest_tree<NI>(*tree, x, valid, q, w, periodic, k, out)) ||
+         nearest_fast<NI>(x, valid, size, q, w, periodic, k, out, keys, picked);
+}
+
 #else
 constexpr bool kFastSearch = false;
 #endif
@@ -665,43 +675,32 @@ ffi::Error nearest(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> valid, ffi::B
 #endif
   std::vector<int64_t> index(lead.size(), 0);
   for (int64_t r = 0; r < rows; ++r, next_index(index, lead)) {
-    const int64_t rx = row_of(bx, index);
+    const int64_t rx = row_of(bx, index), rv = row_of(bv, index);
     const float* xr = x.typed_data() + rx * n * size;
-    const bool* vr = valid.typed_data() + row_of(bv, index) * size;
+    const bool* vr = valid.typed_data() + rv * size;
     const float* wr = w.typed_data() + row_of(bw, index) * n;
     const float* qr = q.typed_data() + row_of(bq, index) * n;
     int32_t* o = out->typed_data() + r * k;
     const auto ps = static_cast<uint64_t>(periodic);
 #if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
-    bool done = false;
-    if (rx < kTrees && row_of(bv, index) == rx && k <= 64 && n <= 8) {
-      Tree& t = trees[rx];
+    Tree* tree = nullptr;  // this position's tree, if it can serve
+    if (rx < kTrees && rv == rx && k <= 64 && n <= 8) {
+      tree = &trees[rx];
       if (!checked[rx]) {  // this position's memory of the last calls, a few slots changed?
-        if (!update_dirty(t, xr, vr, n, size)) build_tree(t, xr, vr, n, size, wr, k);
+        if (!update_dirty(*tree, xr, vr, n, size)) build_tree(*tree, xr, vr, n, size, wr, k);
         checked[rx] = 1;
       }
-      const bool tree_ok = true;
-      switch (n) {
-        case 1: done = tree_ok && nearest_tree<1>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 2: done = tree_ok && nearest_tree<2>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 3: done = tree_ok && nearest_tree<3>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 4: done = tree_ok && nearest_tree<4>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 5: done = tree_ok && nearest_tree<5>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 6: done = tree_ok && nearest_tree<6>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 7: done = tree_ok && nearest_tree<7>(t, xr, vr, qr, wr, ps, k, o); break;
-        case 8: done = tree_ok && nearest_tree<8>(t, xr, vr, qr, wr, ps, k, o); break;
-      }
     }
-    if (done) continue;
-    switch (n) {  // the common input counts, each compiled with its loop unrolled
-      case 1: done = nearest_fast<1>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 2: done = nearest_fast<2>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 3: done = nearest_fast<3>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 4: done = nearest_fast<4>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 5: done = nearest_fast<5>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 6: done = nearest_fast<6>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 7: done = nearest_fast<7>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 8: done = nearest_fast<8>(xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+    bool done = false;
+    switch (n) {  // the common input counts, each compiled with its loops unrolled
+      case 1: done = search_fast<1>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 2: done = search_fast<2>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 3: done = search_fast<3>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 4: done = search_fast<4>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 5: done = search_fast<5>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 6: done = search_fast<6>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 7: done = search_fast<7>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
+      case 8: done = search_fast<8>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
       default: break;
     }
     if (done) continue;
