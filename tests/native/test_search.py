@@ -14,19 +14,22 @@ from runhelp import assert_same_run
 from vgbp_jax import config, native, runner
 from vgbp_jax.approx import llr
 
-fast = pytest.mark.skipif(not native.fast_search(), reason="no compiled vectorised search here")
+compiled = pytest.mark.skipif(not native.available(), reason="the kernel could not be compiled")
 
 
-def searches(n_in: int, slots: int, k: int, periodic):
+def searches(n_in: int, slots: int, k: int, periodic, prepared: bool = False):
     """(kernel, full): jitted searches of a batch of memories (x: S x n x N, valid: S x N) for a
-    batch of queries each (S x C x n), with and without the kernel."""
+    batch of queries each (S x C x n), with and without the kernel (``prepared``: the memories
+    prepared first, llr.prepared, as the planner does)."""
     mem = llr.LLRMemory(jnp.zeros((n_in, slots)), jnp.zeros((1, slots)), jnp.zeros(slots, bool), 0)
     plain = spec_of(mem, k, periodic)
-    with_kernel = spec_of(mem, k, periodic, search=native.nearest)
+    rules = {"search": native.nearest, "prepare": native.prepare if prepared else None}
+    with_kernel = spec_of(mem, k, periodic, **rules)
 
     def batch(spec):
         def one(x, valid, qs, w):
             m = llr.LLRMemory(x, jnp.zeros((1, x.shape[1]), x.dtype), valid, jnp.int32(0))
+            m = llr.prepared(spec, m, w)
             return jax.vmap(lambda q: llr.nearest(spec, m, q, w)[0])(qs)
 
         return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
@@ -46,14 +49,16 @@ def queries(rng, x, valid, count, spread):
     return out
 
 
-@fast
+@compiled
+@pytest.mark.parametrize("prepared", [False, True])
 @pytest.mark.parametrize(("n_in", "slots", "k"), [(3, 300, 10), (3, 400, 30), (6, 500, 20)])
-def test_the_search_is_the_full_search_as_memories_fill_and_change(rng, n_in, slots, k):
+def test_the_search_is_the_full_search_as_memories_fill_and_change(rng, n_in, slots, k, prepared):
     """FIFO insertions, one a step (the tree patched, then built again), repeated samples,
     a sample written back bit for bit into its slot, memories with fewer than K samples, and
-    two batch sizes in turn (so a memory meets another's tree)."""
+    two batch sizes in turn (so a memory meets another's tree); with and without a prepared
+    memory."""
     periodic = (True,) + (False,) * (n_in - 1)
-    kernel, full = searches(n_in, slots, k, periodic)
+    kernel, full = searches(n_in, slots, k, periodic, prepared)
     w = jnp.asarray(np.linspace(1.0, 0.2, n_in).astype(np.float32))
     x = np.zeros((3, n_in, slots), np.float32)
     valid = np.zeros((3, slots), bool)
@@ -80,7 +85,7 @@ def test_the_search_is_the_full_search_as_memories_fill_and_change(rng, n_in, sl
         np.testing.assert_array_equal(kernel(*args), full(*args), err_msg=f"step {step}")
 
 
-@fast
+@compiled
 def test_a_memory_of_ties_and_non_finite_queries_are_the_full_searchs(rng):
     """Many samples at one point (more tied at the K-th key than the fast path keeps), samples
     and a query that are not finite, a zero weight, and K above 32."""
@@ -98,30 +103,58 @@ def test_a_memory_of_ties_and_non_finite_queries_are_the_full_searchs(rng):
             np.testing.assert_array_equal(kernel(*args), full(*args))
 
 
-@fast
+@compiled
+def test_a_token_is_trusted_only_while_its_tree_is_unchanged(rng):
+    """prepare(A), then prepare(B) at the same position (the tree is now B's), then a search of
+    A with A's token: the token is stale, so the kernel checks A and gives A's neighbours. And
+    the token names x and valid as they were: a write gives a memory without it."""
+    periodic, w = (True, False, False), jnp.asarray([1.0, 0.1, 1.0], jnp.float32)
+
+    def memory(seed):
+        x = np.random.default_rng(seed).normal(0, 1, (3, 300)).astype(np.float32)
+        return llr.LLRMemory(jnp.asarray(x), jnp.zeros((1, 300)), jnp.ones(300, bool), 300)
+
+    a, b = memory(1), memory(2)
+    spec = spec_of(a, 10, periodic, search=native.nearest, prepare=native.prepare)
+    prepare = jax.jit(lambda m: llr.prepared(spec, m, w))
+    search = jax.jit(lambda m, q: llr.nearest(spec, m, q, w)[0])
+    full = jax.jit(lambda m, q: llr.nearest(spec_of(a, 10, periodic), m, q, w)[0])
+    q = jnp.asarray(np.asarray(a.x[:, 5]) + 0.01)
+    a_ready = prepare(a)
+    np.testing.assert_array_equal(search(a_ready, q), full(a, q))
+    prepare(b)  # the position's tree: B's
+    np.testing.assert_array_equal(search(a_ready, q), full(a, q))
+    assert llr.write(a_ready, jnp.int32(0), jnp.ones(3), jnp.ones(1)).token is None
+
+
+@compiled
 def test_the_planners_program_calls_the_kernel():
+    """Its search, and its preparation of a memory (llr.prepared), as the planner calls them."""
     mem = llr.LLRMemory(jnp.zeros((3, 200)), jnp.zeros((2, 200)), jnp.ones(200, bool), 0)
-    spec = spec_of(mem, 10, (True, False, False), search=native.nearest)
-    text = jax.jit(lambda q: llr.nearest(spec, mem, q, jnp.ones(3))[0]).lower(jnp.zeros(3))
-    assert "vgbp_nearest_f32" in text.compile().as_text()
+    spec = spec_of(mem, 10, (True, False, False), search=native.nearest, prepare=native.prepare)
+    w = jnp.ones(3)
+    text = jax.jit(lambda q: llr.nearest(spec, llr.prepared(spec, mem, w), q, w)[0])
+    compiled = text.lower(jnp.zeros(3)).compile().as_text()
+    assert "vgbp_nearest_f32" in compiled and "vgbp_prepare_f32" in compiled
 
 
-def test_without_the_vectorised_search_the_full_search_is_traced(monkeypatch):
-    monkeypatch.setattr(native, "fast_search", lambda: False)
+def test_without_the_kernel_the_full_search_is_traced(monkeypatch):
+    monkeypatch.setattr(native, "available", lambda: False)
     mem = llr.LLRMemory(jnp.zeros((3, 200)), jnp.zeros((2, 200)), jnp.ones(200, bool), 0)
-    spec = spec_of(mem, 10, (True, False, False), search=native.nearest)
-    text = jax.jit(lambda q: llr.nearest(spec, mem, q, jnp.ones(3))[0]).lower(jnp.zeros(3))
-    assert "vgbp_nearest" not in text.as_text()
+    spec = spec_of(mem, 10, (True, False, False), search=native.nearest, prepare=native.prepare)
+    w = jnp.ones(3)
+    text = jax.jit(lambda q: llr.nearest(spec, llr.prepared(spec, mem, w), q, w)[0])
+    assert "vgbp_" not in text.lower(jnp.zeros(3)).as_text()
 
 
-@fast
+@compiled
 @pytest.mark.slow
 def test_a_planner_run_is_bitwise_the_same_with_the_full_search(monkeypatch):
     """The search changes nothing but the speed: every return and the final agents equal."""
     cfg = config.load("pendulum-vgbp-plan", {"seeds": 2, "trials": 3, "plan.candidates": 3})
     with_kernel = runner.run(cfg)
     jax.clear_caches()
-    monkeypatch.setattr(native, "fast_search", lambda: False)
+    monkeypatch.setattr(native, "available", lambda: False)
     without = runner.run(cfg)
     jax.clear_caches()
     assert_same_run(with_kernel, without)

@@ -58,6 +58,8 @@ class ProcessModel(NamedTuple):
     predict: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
     # (s_{k+1} predicted, A = d s_{k+1} / d s, B = d s_{k+1} / d a) at (s, a), for the planner
     linearise: Callable[[llr.LLRMemory, jax.Array, jax.Array, Any], tuple]
+    # the memory ready for many queries before it changes (llr.prepared), for the planner
+    prepared: Callable[[llr.LLRMemory, Any], llr.LLRMemory] = lambda mem, hp: mem
 
 
 def process_model(static: dict[str, Any], env, search: bool = False) -> ProcessModel:
@@ -74,7 +76,7 @@ def process_model(static: dict[str, Any], env, search: bool = False) -> ProcessM
     d, n_a = env.state_dim, env.action_dim
     state_periodic = jnp.asarray(env.periodic())
     # inputs (s, a), the action not an angle; outputs s_{k+1} - s_k
-    rules = {"search": native.nearest} if search else {}
+    rules = {"search": native.nearest, "prepare": native.prepare} if search else {}
     spec = memory_spec(static, "model", env.periodic() + (False,) * n_a, d, **rules)
 
     def init(hp):
@@ -107,7 +109,10 @@ def process_model(static: dict[str, Any], env, search: bool = False) -> ProcessM
     def linearise(mem, s, a, hp):
         return local_linear_model(s, local_fit(mem, s, a, hp), state_periodic)
 
-    return ProcessModel(init, insert, input_jacobian, predict, linearise)
+    def prepared(mem, hp):
+        return llr.prepared(spec, mem, hp["model"]["scaling"])
+
+    return ProcessModel(init, insert, input_jacobian, predict, linearise, prepared)
 
 
 def local_linear_model(s, beta, state_periodic):

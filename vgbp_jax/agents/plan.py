@@ -72,8 +72,10 @@ def make(static: dict[str, Any], env) -> Agent:
         n_a standard normal), refined by ``n_iter`` iLQR iterations; without ``search``, ``start``
         alone refined."""
 
+        memory = model.prepared(state.model, hp)  # (C + 1) H queries before it changes
+
         def linearise(x, u):
-            return model.linearise(state.model, x, u, hp)
+            return model.linearise(memory, x, u, hp)
 
         def value(x):
             return critic.value(state.critic, x, hp)

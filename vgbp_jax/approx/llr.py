@@ -82,9 +82,12 @@ class LLRSpec:
     refit: bool = False  # a new sample's neighbours take the local fit's outputs (``admit``)
     select: Callable[[Array, int], Array] = smallest_k  # the k-NN selection: smallest_k's indices
     # The whole k-NN search in one call, ``search(x, valid, q, w, k=, periodic=, metric=,
-    # default=)``, with the indices of ``default`` (distance_key, then select): the compiled
-    # kernel's k-d tree (vgbp_jax.native.nearest); None: distance_key, then select.
+    # default=, token=)``, with the indices of ``default`` (distance_key, then select): the
+    # compiled kernel's k-d tree (vgbp_jax.native.nearest); None: distance_key, then select.
     search: Callable | None = None
+    # Its preparation of a memory for many searches, ``prepare(x, valid, w, k=, periodic=,
+    # metric=) -> token`` or None (vgbp_jax.native.prepare; see ``prepared``).
+    prepare: Callable | None = None
 
     @property
     def inputs(self) -> int:
@@ -114,6 +117,9 @@ class LLRMemory(NamedTuple):
     count: Int[Array, ""]  # samples inserted so far
     # the redundancy measure of each sample (the ``redundant`` and ``misfit`` rules); None else
     measure: Float[Array, " N"] | None = None
+    # the search's token for x and valid as they are (``prepared``); None else. Every write
+    # builds a new memory without it: x and valid are never changed by ``_replace``.
+    token: Int[Array, " 2"] | None = None
 
 
 def init(spec: LLRSpec, dtype=None) -> LLRMemory:
@@ -201,8 +207,19 @@ def nearest(spec: LLRSpec, mem: LLRMemory, q: Float[Array, " n"], w: Float[Array
         idx = full_search(mem.x, mem.valid, q, w)
     else:
         kw = {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
-        idx = spec.search(mem.x, mem.valid, q, w, **kw, default=full_search)
+        idx = spec.search(mem.x, mem.valid, q, w, **kw, default=full_search, token=mem.token)
     return idx, mem.valid[idx].astype(mem.x.dtype)
+
+
+def prepared(spec: LLRSpec, mem: LLRMemory, w: Float[Array, " n"]) -> LLRMemory:
+    """``mem`` with its search's token (``spec.prepare``), for many queries before it changes
+    (the planner's hundreds a step): the compiled search then checks the memory against its
+    k-d tree once, here, instead of at every call. The same neighbours either way. Without a
+    ``spec.prepare`` (or where it does not serve), ``mem`` as it is."""
+    if spec.prepare is None:
+        return mem
+    kw = {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
+    return mem._replace(token=spec.prepare(mem.x, mem.valid, w, **kw))
 
 
 def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n m"]) -> Float[Array, "n m"]:

@@ -13,10 +13,12 @@ Performance).
 indices, bit for bit), for the planner (agents/plan.py), whose (C + 1) H model queries a step
 were four fifths of its time (measured): the library keeps a k-d tree of each memory it is asked
 about, patched for the few samples inserted since it was built, so a query reads a few hundred
-of the 2,500 samples (``smallest_k.cc``; with AVX-512, float32, K <= 64, at most 8 inputs;
-elsewhere the JAX path). Exactness rests on computing each key as XLA:CPU does (the same
-operations, fused multiply-adds where XLA fuses them); the library's self-test,
-tests/native/test_search.py and a planner run compared bitwise with the JAX path check it.
+of the 2,500 samples (``smallest_k.cc``; float32, K <= 64, at most 8 inputs; elsewhere the JAX
+path). ``prepare`` checks a memory against its tree once for the many searches that follow (a
+token they carry; a stale one is never trusted). Exactness rests on computing each key as
+XLA:CPU does (the same operations, fused multiply-adds where XLA fuses them); the library's
+self-test, tests/native/test_search.py and a planner run compared bitwise with the JAX path
+check it.
 
 The kernels are compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
 against the FFI headers that jaxlib ships, and kept in the user cache (``$VGBP_NATIVE_DIR``, else
@@ -70,7 +72,7 @@ _TARGETS = {
     np.dtype(np.float32): "vgbp_smallest_k_f32",
     np.dtype(np.float64): "vgbp_smallest_k_f64",
 }
-_SEARCH_TARGET = "vgbp_nearest_f32"
+_SEARCH_TARGET, _PREPARE_TARGET = "vgbp_nearest_f32", "vgbp_prepare_f32"
 # -march=native: the processor's vector units and fused multiply-add, as XLA:CPU uses them in the
 # distance keys (``nearest`` computes them the same way); -ffp-contract=off: no fused operation
 # where the source has none.
@@ -208,7 +210,7 @@ def _self_test(path: Path) -> None:
 def _register(path: Path) -> None:
     """Load the library and register its kernels with XLA."""
     lib = ctypes.cdll.LoadLibrary(str(path))
-    for name in [*_TARGETS.values(), _SEARCH_TARGET]:
+    for name in [*_TARGETS.values(), _SEARCH_TARGET, _PREPARE_TARGET]:
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
 
 
@@ -319,22 +321,25 @@ def smallest_k(x: jax.Array, k: int) -> jax.Array:
     return jax.lax.platform_dependent(jax.lax.stop_gradient(x), cpu=kernel, default=top_k)
 
 
-def _search_kernel(x, valid, q, w, *, k: int, periodic):
-    """The kernel's search (registered for the CPU only)."""
+def _search_kernel(x, valid, q, w, token=None, *, k: int, periodic):
+    """The kernel's search (registered for the CPU only); ``token``: ``prepare``'s for this
+    memory, else none (the kernel then checks the memory against its tree)."""
     call = jax.ffi.ffi_call(
         _SEARCH_TARGET,
         jax.ShapeDtypeStruct((k,), jnp.int32),
         vmap_method="expand_dims",  # the kernel broadcasts a memory over the queries it serves
     )
     mask = np.int64(sum(1 << j for j, angle in enumerate(periodic) if angle))
-    return call(x, valid, w, q, periodic=mask)
+    token = jnp.zeros(2, jnp.int32) if token is None else token  # 0: never issued
+    return call(x, valid, w, q, token, periodic=mask)
 
 
-@functools.cache
-def fast_search() -> bool:
-    """Whether ``nearest`` runs the kernel's vectorised search (AVX-512 on this processor)."""
-    path = library()
-    return path is not None and bool(ctypes.cdll.LoadLibrary(str(path)).vgbp_nearest_fast())
+def _prepare_kernel(x, valid, w, *, k: int):
+    """The kernel's preparation of a memory's tree (registered for the CPU only)."""
+    call = jax.ffi.ffi_call(
+        _PREPARE_TARGET, jax.ShapeDtypeStruct((2,), jnp.int32), vmap_method="expand_dims"
+    )
+    return call(x, valid, w, k=np.int64(k))
 
 
 # What the kernel's search serves (its fixed-size buffers and unrolled loops); other memories get
@@ -342,16 +347,40 @@ def fast_search() -> bool:
 SEARCH_K, SEARCH_INPUTS, SEARCH_SLOTS = 64, 8, 128
 
 
-def nearest(x, valid, q, w, *, k: int, periodic, metric: str, default):
+def _serves(x, k: int, periodic, metric: str) -> bool:
+    """Whether the kernel's search serves this memory (else the JAX path)."""
+    usable = x.dtype == jnp.float32 and metric == "euclidean" and len(periodic) <= SEARCH_INPUTS
+    return usable and k <= SEARCH_K and x.shape[-1] >= SEARCH_SLOTS and available()
+
+
+def nearest(x, valid, q, w, *, k: int, periodic, metric: str, default, token=None):
     """The indices of the ``k`` nearest valid samples to ``q`` of an LLR memory (inputs ``x``,
     n x N, and ``valid``) under llr's ``metric`` with weights ``w`` (``periodic``: which inputs
     are angles): ``default(x, valid, q, w)``'s, llr.nearest's distances and selection, computed
-    in one call by the kernel where it has its vectorised search (AVX-512; float32, the Euclidean
-    metric, K <= 64, at most 8 inputs, 128 slots or more: the same indices bit for bit, measured
-    on the pendulum planner), else by ``default``."""
-    usable = x.dtype == jnp.float32 and metric == "euclidean" and len(periodic) <= SEARCH_INPUTS
-    if not (usable and k <= SEARCH_K and x.shape[-1] >= SEARCH_SLOTS and fast_search()):
+    in one call by the kernel where it serves (float32, the Euclidean metric, K <= 64, at most
+    8 inputs, 128 slots or more: the same indices bit for bit, measured on the pendulum planner),
+    else by ``default``. ``token``: ``prepare``'s for this memory (x and valid as they are)."""
+    if not _serves(x, k, periodic, metric):
         return default(x, valid, q, w)
     kernel = functools.partial(_search_kernel, k=k, periodic=tuple(periodic))
     args = [jax.lax.stop_gradient(a) for a in (x, valid, q, w)]
-    return jax.lax.platform_dependent(*args, cpu=kernel, default=default)
+    if token is not None:
+        args.append(token)
+
+    def full(x, valid, q, w, *token):
+        return default(x, valid, q, w)
+
+    return jax.lax.platform_dependent(*args, cpu=kernel, default=full)
+
+
+def prepare(x, valid, w, *, k: int, periodic, metric: str):
+    """A token for ``nearest`` on this memory (x, valid as they are, weights ``w``), for many
+    searches before it changes: the kernel checks the memory against its tree here once, and a
+    search with the token does not again (the token names the tree's state, and any later change
+    of the tree makes it stale: a search with a stale token checks, so the result never depends
+    on it). None where the kernel does not serve."""
+    if not _serves(x, k, periodic, metric):
+        return None
+    kernel = functools.partial(_prepare_kernel, k=k)
+    args = [jax.lax.stop_gradient(a) for a in (x, valid, w)]
+    return jax.lax.platform_dependent(*args, cpu=kernel, default=lambda *_: jnp.zeros(2, jnp.int32))

@@ -13,6 +13,7 @@
 // dozen of 2500 in a run), and only those are sorted.
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -22,7 +23,8 @@
 #if defined(__SSE2__)
 #include <emmintrin.h>
 #endif
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+
+#if defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -161,20 +163,18 @@ ffi::Error smallest_k(ffi::Buffer<D> x, ffi::ResultBuffer<ffi::S32> out) {
 // vgbp_nearest_f32(x, valid, w, q) -> the K nearest valid samples of an LLR memory to each query:
 // the indices smallest_k gives on llr.distance_key's keys (invalid slots +inf), the whole search
 // in one call, for the planner (not in the paper), whose hundreds of model queries a step were
-// most of its time. Three paths, each exact:
+// most of its time. Two paths, each exact:
 //
 // * a k-d tree of the memory, kept between calls (nearest_tree, below): a query reads the few
 //   leaves near it, a few hundred of 2,500 samples;
-// * where there is no tree (fewer than 2K samples, more than 8 inputs): every key, 16 samples at
-//   a time with AVX-512, with the minima of 64 interleaved groups in the same pass; the K-th
-//   smallest minimum (an upper bound on the K-th key: any K of them are K distinct entries); the
-//   few dozen entries at or below it compressed out and ordered (nearest_fast);
-// * otherwise (fewer than 128 slots, K above 64, a query or a memory with non-finite values, many
-//   ties): every key, then smallest_row (nearest_all).
+// * where there is no tree or it does not serve (fewer than 2K samples, K above 64, more than 8
+//   inputs, a query or a memory with non-finite values, many ties): every key, then smallest_row
+//   (nearest_all).
 //
-// Ordering picks by (key, slot) makes ties go to the lower slot, as top_k's do. The keys are computed as XLA:CPU computes llr.distance_key on this processor, operation for
-// operation: the wrapped offset by two selects, w (x - q) squared, the squares summed by fused
-// multiply-adds (XLA's fusion emits them on a processor that has them), in the thread and so the
+// Ordering picks by (key, slot) makes ties go to the lower slot, as top_k's do. The keys are
+// computed as XLA:CPU computes llr.distance_key on this processor, operation for operation: the
+// wrapped offset by two selects, w (x - q) squared, the squares summed by fused multiply-adds
+// (XLA's fusion emits them on a processor that has them), in the thread and so the
 // floating-point mode XLA runs the call in. So the indices are the same bit for bit (the
 // self-test and tests/native compare them with the JAX path).
 
@@ -202,128 +202,6 @@ inline float key_of(const float* x, int64_t size, int64_t n, int64_t i, const fl
   return total;
 }
 
-// The reference path: every key, then smallest_row.
-void nearest_all(const float* x, const bool* valid, int64_t size, int64_t n, const float* q,
-                 const float* w, uint64_t periodic, int64_t k, int32_t* out,
-                 std::vector<float>& keys, std::vector<Candidate<float>>& scratch) {
-  keys.resize(size);
-  for (int64_t i = 0; i < size; ++i)
-    keys[i] = valid[i] ? key_of(x, size, n, i, q, w, periodic)
-                       : std::numeric_limits<float>::infinity();
-  smallest_row(keys.data(), size, k, out, scratch);
-}
-
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
-constexpr bool kFastSearch = true;
-
-inline __m512i order_keys16(__m512 v) {
-  const __m512i s = _mm512_castps_si512(v);
-  return _mm512_xor_si512(s, _mm512_and_si512(_mm512_srai_epi32(s, 31), _mm512_set1_epi32(0x7fffffff)));
-}
-
-// The keys of 16 slots from i (the ``live`` ones) as order keys, +inf's for the invalid ones;
-// NI inputs, fixed at compile time so that the loop over them unrolls.
-template <int NI, bool AllValid = false>
-inline __m512i keys16(const float* x, const bool* valid, int64_t size, int64_t i, __mmask16 live,
-                      const __m512* q, const __m512* w, uint64_t periodic) {
-  const __m512 pi = _mm512_set1_ps(static_cast<float>(3.141592653589793));
-  const __m512 minus_pi = _mm512_set1_ps(-static_cast<float>(3.141592653589793));
-  const __m512 two_pi = _mm512_set1_ps(static_cast<float>(6.283185307179586));
-  __m512 total = _mm512_setzero_ps();
-  for (int j = 0; j < NI; ++j) {
-    __m512 d = _mm512_sub_ps(_mm512_maskz_loadu_ps(live, x + j * size + i), q[j]);
-    if (periodic >> j & 1) {
-      const __mmask16 above = _mm512_cmp_ps_mask(d, pi, _CMP_GE_OQ);
-      const __mmask16 below = _mm512_cmp_ps_mask(d, minus_pi, _CMP_LT_OQ);
-      d = _mm512_mask_add_ps(_mm512_mask_sub_ps(d, above, d, two_pi), below, d, two_pi);
-    }
-    const __m512 t = _mm512_mul_ps(w[j], d);
-    total = j == 0 ? _mm512_mul_ps(t, t) : _mm512_fmadd_ps(t, t, total);
-  }
-  __mmask16 ok = live;
-  if (!AllValid) {
-    const __m128i bytes = _mm_maskz_loadu_epi8(live, valid + i);
-    ok = _mm512_test_epi32_mask(_mm512_cvtepu8_epi32(bytes), _mm512_set1_epi32(0xff));
-  }
-  return order_keys16(_mm512_mask_blend_ps(ok, _mm512_set1_ps(std::numeric_limits<float>::infinity()), total));
-}
-
-// (key, slot) as one integer, ordered as smallest_row orders candidates.
-inline uint64_t pack(int32_t key, int32_t slot) {
-  return static_cast<uint64_t>(static_cast<uint32_t>(key) ^ 0x80000000u) << 32 | static_cast<uint32_t>(slot);
-}
-
-// The K smallest of the distinct values v[0 .. m), ascending, into ``best`` (m >= K; v padded with
-// room to a multiple of 8): each value's rank counted against all, without a branch on the data.
-inline void smallest_of(uint64_t* v, int64_t m, int64_t k, uint64_t* best) {
-  const int64_t padded = (m + 7) / 8 * 8;
-  for (int64_t a = m; a < padded; ++a) v[a] = ~uint64_t{0};
-  for (int64_t a = 0; a < m; ++a) {
-    const __m512i p = _mm512_set1_epi64(static_cast<long long>(v[a]));
-    int rank = 0;
-    for (int64_t b = 0; b < padded; b += 8)
-      rank += __builtin_popcount(_mm512_cmplt_epu64_mask(_mm512_loadu_si512(v + b), p));
-    if (rank < k) best[rank] = v[a];
-  }
-}
-
-// The full search with AVX-512 for one query; false where it does not apply (then nearest_all).
-template <int NI>
-bool nearest_fast(const float* x, const bool* valid, int64_t size, const float* q,
-                  const float* w, uint64_t periodic, int64_t k, int32_t* out,
-                  std::vector<int32_t>& keys, std::vector<int32_t>& picked) {
-  constexpr int64_t G = 64, kMaxPicked = 128;
-  if (size < 2 * G || k > G) return false;
-  keys.resize(size + G);
-  picked.resize(size + 16);
-  // raw pointers: a vector store may alias anything, the vectors' own pointers included
-  int32_t* const key_at = keys.data();
-  int32_t* const pick = picked.data();
-  __m512 qv[NI], wv[NI];
-  for (int j = 0; j < NI; ++j) qv[j] = _mm512_set1_ps(q[j]), wv[j] = _mm512_set1_ps(w[j]);
-  const __m512i top = _mm512_set1_epi32(std::numeric_limits<int32_t>::max());
-  __m512i lowest[4] = {top, top, top, top};  // the minima of the groups i mod 64
-  for (int64_t i = 0; i < size; i += G) {  // the keys, 64 at a time
-    for (int g = 0; g < 4; ++g) {
-      const int64_t at = i + 16 * g, left = size - at;
-      const __mmask16 live = left >= 16 ? 0xffff : left <= 0 ? 0 : static_cast<__mmask16>((1u << left) - 1);
-      const __m512i key = keys16<NI>(x, valid, size, at, live, qv, wv, periodic);
-      _mm512_storeu_si512(key_at + at, key);
-      lowest[g] = _mm512_mask_min_epi32(lowest[g], live, lowest[g], key);
-    }
-  }
-  // The K-th smallest minimum, by bisection of the key range: the least t with at least K minima
-  // at or below it (keys are int32; 32 halvings of the signed range).
-  int64_t lo = std::numeric_limits<int32_t>::min(), hi = std::numeric_limits<int32_t>::max();
-  while (lo < hi) {
-    const int64_t mid = lo + ((hi - lo) >> 1);
-    const __m512i t = _mm512_set1_epi32(static_cast<int32_t>(mid));
-    int at_most = 0;
-    for (int g = 0; g < 4; ++g) at_most += __builtin_popcount(_mm512_cmple_epi32_mask(lowest[g], t));
-    if (at_most >= k) hi = mid;
-    else lo = mid + 1;
-  }
-  const auto bound = static_cast<int32_t>(lo);
-  int64_t m = 0;  // the candidates: every entry at or below the bound
-  const __m512i lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-  for (int64_t i = 0; i < size; i += 16) {
-    const __mmask16 live = size - i >= 16 ? 0xffff : static_cast<__mmask16>((1u << (size - i)) - 1);
-    const __m512i key = _mm512_maskz_loadu_epi32(live, key_at + i);
-    const __mmask16 in = _mm512_mask_cmple_epi32_mask(live, key, _mm512_set1_epi32(bound));
-    // compressed in a register and stored whole (a compressing store to memory is slow on some
-    // processors); ``picked`` has 16 entries to spare
-    const __m512i slots = _mm512_add_epi32(lanes, _mm512_set1_epi32(static_cast<int32_t>(i)));
-    _mm512_storeu_si512(pick + m, _mm512_maskz_compress_epi32(in, slots));
-    m += __builtin_popcount(in);
-    if (m > kMaxPicked) return false;
-  }
-  alignas(64) uint64_t pairs[kMaxPicked + 16], best[G];
-  for (int64_t a = 0; a < m; ++a) pairs[a] = pack(key_at[pick[a]], pick[a]);
-  smallest_of(pairs, m, k, best);  // m >= K: the K minima are at or below the bound
-  for (int64_t j = 0; j < k; ++j) out[j] = static_cast<int32_t>(best[j] & 0xffffffffu);
-  return true;
-}
-
 // ---- The k-d tree: the planner queries one memory hundreds of times before it changes ----
 //
 // A tree of the memory's valid samples (median splits along the input of the largest scaled
@@ -339,58 +217,116 @@ bool nearest_fast(const float* x, const bool* valid, int64_t size, const float* 
 // the tree and searched directly; more, or another shape, and the tree is built again. So the
 // planner's 20 calls a step share one tree per memory, and a tree lasts 16 insertions. A call on
 // another thread (or a memory at another position) builds its own: slower, never wrong.
+//
+// Its loops run eight lanes at a time in GCC's and Clang's vector types, which the compiler
+// emits as the processor's vector instructions (-march=native: AVX2 or AVX-512, NEON), with two
+// x86 intrinsics where there is no portable spelling (a fused multiply-add, a comparison's lanes
+// as bits). Keys compare as the bits of their floats, as int32: the keys of finite samples are
+// not negative (the tree holds finite samples only, and a query is finite), and a left-out
+// sample's key is kTop, above every other.
+
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+constexpr int64_t kLanes = 8;
+constexpr int32_t kTop = std::numeric_limits<int32_t>::max();
+
+inline v8f load8(const float* p) {
+  v8f v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline v8i load8(const int32_t* p) {
+  v8i v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline void store8(int32_t* p, v8i v) { std::memcpy(p, &v, sizeof v); }
+inline int64_t whole(int64_t m) { return (m + kLanes - 1) / kLanes * kLanes; }
+
+// Bit l set where lane l of a comparison's result is true (all ones).
+inline unsigned lanes_of(v8i c) {
+#if defined(__AVX__)
+  return static_cast<unsigned>(_mm256_movemask_ps(reinterpret_cast<__m256>(c)));
+#else
+  unsigned bits = 0;
+  for (int l = 0; l < kLanes; ++l) bits |= static_cast<unsigned>(c[l] != 0) << l;
+  return bits;
+#endif
+}
+
+inline int32_t lane_min(v8i v) {
+  int32_t low = v[0];
+  for (int l = 1; l < kLanes; ++l) low = std::min(low, v[l]);
+  return low;
+}
+inline int32_t lane_max(v8i v) {
+  int32_t high = v[0];
+  for (int l = 1; l < kLanes; ++l) high = std::max(high, v[l]);
+  return high;
+}
 
 struct Tree {
   std::vector<float> x;         // the memory it was built from (n x N), to recognise it
   std::vector<uint8_t> valid;
-  int64_t n = 0, size = 0, count = 0, leaves = 0;  // count: the valid samples
-  std::vector<float> inputs;    // the valid samples' inputs in leaf order (n x count)
-  std::vector<int32_t> slots;   // their slots
+  int64_t n = 0, size = 0, k = 0, count = 0, leaves = 0;  // count: the valid samples
+  // The valid samples' inputs in leaf order (n x count), their slots, and kTop for those left
+  // out (``dirty``), else 0 (each padded with a block: a query reads whole blocks).
+  std::vector<float> inputs;
+  std::vector<int32_t> slots, dead;
   std::vector<int32_t> start;   // leaf l: samples start[l] .. start[l + 1]
-  std::vector<float> lo, hi;    // the leaves' boxes (n x leaves, padded to 16)
+  std::vector<float> lo, hi;    // the leaves' boxes (n x leaves)
   std::vector<int32_t> position;  // slot -> its place in the leaves, -1 if none
   // The slots whose sample differs from the one the tree was built from (at most kDirty: more,
-  // and the tree is built again). The tree skips them (``dead``, by place); a query computes
-  // the keys of the valid ones directly.
+  // and the tree is built again). The tree leaves them out; a query computes the keys of the
+  // valid ones directly, from ``fresh_inputs`` (n x kDirty).
   std::vector<int32_t> dirty;
-  std::vector<uint8_t> dead;
-  // The valid dirty slots and their inputs now (n x 16), for a query's keys in one pass.
   int64_t fresh = 0;
-  alignas(64) float fresh_inputs[8 * 16];
-  alignas(64) int32_t fresh_slots[16];
+  float fresh_inputs[8 * 16];
+  int32_t fresh_slots[16];
+  uint64_t version = 0;  // changed whenever the tree is checked against a memory (0: never)
 };
 
 constexpr int64_t kDirty = 16;
 
 // Finds the slots where the memory differs from the tree's; false if more than kDirty (or
-// another shape): then the tree must be built again.
-bool update_dirty(Tree& t, const float* x, const bool* valid, int64_t n, int64_t size) {
-  if (t.n != n || t.size != size) return false;
-  for (int32_t slot : t.dirty)
-    if (t.position[slot] >= 0) t.dead[t.position[slot]] = 0;
+// another shape or K): then the tree must be built again. Compared bit for bit, 64 slots at a time
+// (a NaN equals itself, -0 differs from +0).
+bool update_dirty(Tree& t, const float* x, const bool* valid, int64_t n, int64_t size, int64_t k) {
+  if (t.n != n || t.size != size || t.k != k) return false;
+  auto leave_out = [&t](int32_t slot, bool out) {  // a slot's sample in or out of its leaf
+    if (t.position[slot] >= 0) t.dead[t.position[slot]] = out ? kTop : 0;
+  };
+  for (int32_t slot : t.dirty) leave_out(slot, false);
   t.dirty.clear();
-  const uint32_t* now = reinterpret_cast<const uint32_t*>(x);
-  const uint32_t* then = reinterpret_cast<const uint32_t*>(t.x.data());
-  for (int64_t i = 0; i < size; i += 16) {
-    const int64_t left = size - i;
-    const __mmask16 live = left >= 16 ? 0xffff : static_cast<__mmask16>((1u << left) - 1);
-    __mmask16 changed = _mm_mask_cmpneq_epi8_mask(live, _mm_maskz_loadu_epi8(live, valid + i),
-                                                  _mm_maskz_loadu_epi8(live, t.valid.data() + i));
-    for (int64_t j = 0; j < n; ++j)  // bit for bit (a NaN equals itself, -0 differs from +0)
-      changed |= _mm512_mask_cmpneq_epi32_mask(live, _mm512_maskz_loadu_epi32(live, now + j * size + i),
-                                               _mm512_maskz_loadu_epi32(live, then + j * size + i));
-    while (changed) {
-      const int e = __builtin_ctz(changed);
-      changed &= changed - 1;
+  const auto* now = reinterpret_cast<const uint32_t*>(x);
+  const auto* then = reinterpret_cast<const uint32_t*>(t.x.data());
+  const auto* valid_now = reinterpret_cast<const uint8_t*>(valid);
+  constexpr int64_t B = 64;
+  uint32_t differs[B];
+  for (int64_t i0 = 0; i0 < size; i0 += B) {
+    const int64_t e = std::min(B, size - i0);
+    for (int64_t i = 0; i < e; ++i) differs[i] = valid_now[i0 + i] ^ t.valid[i0 + i];
+    for (int64_t j = 0; j < n; ++j) {
+      const uint32_t* a = now + j * size + i0;
+      const uint32_t* b = then + j * size + i0;
+      for (int64_t i = 0; i < e; ++i) differs[i] |= a[i] ^ b[i];
+    }
+    uint32_t any = 0;
+    for (int64_t i = 0; i < e; ++i) any |= differs[i];
+    if (!any) continue;
+    for (int64_t i = 0; i < e; ++i) {
+      if (!differs[i]) continue;
       if (static_cast<int64_t>(t.dirty.size()) == kDirty) return false;
-      t.dirty.push_back(static_cast<int32_t>(i + e));
+      t.dirty.push_back(static_cast<int32_t>(i0 + i));
     }
   }
   t.fresh = 0;
   for (int32_t slot : t.dirty) {
-    if (t.position[slot] >= 0) t.dead[t.position[slot]] = 1;
+    leave_out(slot, true);
     if (!valid[slot] || n > 8) continue;
-    for (int64_t j = 0; j < n; ++j) t.fresh_inputs[j * 16 + t.fresh] = x[j * size + slot];
+    for (int64_t j = 0; j < n; ++j)  // a non-finite sample: no tree (its key may be NaN)
+      if (!std::isfinite(x[j * size + slot])) return false;
+    for (int64_t j = 0; j < n; ++j) t.fresh_inputs[j * kDirty + t.fresh] = x[j * size + slot];
     t.fresh_slots[t.fresh++] = slot;
   }
   return true;
@@ -398,7 +334,7 @@ bool update_dirty(Tree& t, const float* x, const bool* valid, int64_t n, int64_t
 
 void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t size,
                 const float* w, int64_t k) {
-  t.n = n, t.size = size;
+  t.n = n, t.size = size, t.k = k;
   t.x.assign(x, x + n * size);
   t.valid.assign(reinterpret_cast<const uint8_t*>(valid), reinterpret_cast<const uint8_t*>(valid) + size);
   std::vector<int32_t> order;
@@ -436,185 +372,303 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
   t.leaves = static_cast<int64_t>(t.start.size());  // 0 (no sample, or a non-finite one): none
   t.start.push_back(static_cast<int32_t>(t.count));
   t.slots = order;
+  t.slots.resize(t.count + kLanes, 0);
+  t.dead.assign(t.count + kLanes, 0);
   t.position.assign(size, -1);
   for (int64_t p = 0; p < t.count; ++p) t.position[order[p]] = static_cast<int32_t>(p);
-  t.dead.assign(t.count + 16, 0);
   t.dirty.clear();
   t.fresh = 0;
-  t.inputs.resize(n * t.count + 16);
+  t.inputs.assign(n * t.count + kLanes, 0.0f);  // the last input's padding
   for (int64_t j = 0; j < n; ++j)
     for (int64_t p = 0; p < t.count; ++p) t.inputs[j * t.count + p] = x[j * size + order[p]];
-  const int64_t padded = (t.leaves + 15) / 16 * 16;
-  t.lo.assign(n * padded, std::numeric_limits<float>::infinity());  // padding: never near
-  t.hi.assign(n * padded, std::numeric_limits<float>::infinity());
+  t.lo.assign(n * t.leaves, 0.0f);
+  t.hi.assign(n * t.leaves, 0.0f);
   for (int64_t l = 0; l < t.leaves; ++l)
     for (int64_t j = 0; j < n; ++j) {
       float lo = std::numeric_limits<float>::infinity(), hi = -lo;
       for (int64_t p = t.start[l]; p < t.start[l + 1]; ++p)
         lo = std::min(lo, t.inputs[j * t.count + p]), hi = std::max(hi, t.inputs[j * t.count + p]);
-      t.lo[j * padded + l] = lo, t.hi[j * padded + l] = hi;
+      t.lo[j * t.leaves + l] = lo, t.hi[j * t.leaves + l] = hi;
     }
 }
 
-// The K-th smallest of the non-negative int32 keys[0 .. m) (m >= K): bisection of the key range,
-// each step a count over the keys, without a branch on the data.
-// ``coarse``: stop once the range is below 2^15, an upper bound on it within 1% (the float's
-// exponent and 7 bits of its mantissa).
-inline int32_t kth_smallest(const int32_t* keys, int64_t m, int64_t k, bool coarse = false) {
-  int64_t lo = 0, hi = std::numeric_limits<int32_t>::max();
-  while (lo < hi && !(coarse && hi - lo < (1 << 15))) {
-    const int64_t mid = lo + ((hi - lo) >> 1);
-    const __m512i t = _mm512_set1_epi32(static_cast<int32_t>(mid));
-    int64_t at_most = 0;
-    for (int64_t i = 0; i < m; i += 16) {
-      const int64_t left = m - i;
-      const __mmask16 live = left >= 16 ? 0xffff : static_cast<__mmask16>((1u << left) - 1);
-      at_most += __builtin_popcount(_mm512_mask_cmple_epi32_mask(live, _mm512_loadu_si512(keys + i), t));
-    }
-    const bool enough = at_most >= k;
-    hi = enough ? mid : hi;
-    lo = enough ? lo : mid + 1;
+// The keys (their bits) of the eight samples from p of inputs n x stride to the query: key_of's
+// operations in the same order, the wrap as selects.
+template <int NI>
+inline v8i keys8(const float* inputs, int64_t stride, int64_t p, const float* q, const float* w,
+                 uint64_t periodic) {
+  const v8f zero = v8f{}, pi = zero + static_cast<float>(3.141592653589793),
+            two_pi = zero + static_cast<float>(6.283185307179586);
+  v8f total = zero;
+  for (int j = 0; j < NI; ++j) {
+    const v8f d = load8(inputs + j * stride + p) - q[j];
+    const v8f wrapped = d >= pi ? d - two_pi : (d < -pi ? d + two_pi : d);
+    const v8f t = w[j] * ((periodic >> j & 1) ? wrapped : d);
+#if defined(__FMA__)
+    total = j == 0 ? t * t : _mm256_fmadd_ps(t, t, total);
+#else
+    total = j == 0 ? t * t : total + t * t;
+#endif
   }
-  return static_cast<int32_t>(coarse ? hi : lo);  // hi: at least K keys at or below it
+  return reinterpret_cast<v8i>(total);
 }
 
-// Keeps the entries of keys and slots [0 .. m) whose key is at most ``kth``, in order; their
-// number.
-inline int64_t compact(int32_t* keys, int32_t* slots, int64_t m, int32_t kth) {
-  int64_t kept = 0;
-  for (int64_t i = 0; i < m; i += 16) {
-    const int64_t left = m - i;
-    const __mmask16 live = left >= 16 ? 0xffff : static_cast<__mmask16>((1u << left) - 1);
-    const __m512i key = _mm512_maskz_loadu_epi32(live, keys + i);
-    const __m512i slot = _mm512_maskz_loadu_epi32(live, slots + i);
-    const __mmask16 in = _mm512_mask_cmple_epi32_mask(live, key, _mm512_set1_epi32(kth));
-    _mm512_storeu_si512(keys + kept, _mm512_maskz_compress_epi32(in, key));  // kept <= i
-    _mm512_storeu_si512(slots + kept, _mm512_maskz_compress_epi32(in, slot));
-    kept += __builtin_popcount(in);
+// Every key of a memory (x n x N), eight at a time as the tree's (keys8), the rest one by one.
+template <int NI>
+void all_keys(const float* x, int64_t size, const float* q, const float* w, uint64_t periodic,
+              float* keys) {
+  int64_t i = 0;
+  for (; i + kLanes <= size; i += kLanes) {
+    const v8i bits = keys8<NI>(x, size, i, q, w, periodic);
+    std::memcpy(keys + i, &bits, sizeof bits);
   }
-  return kept;
+  for (; i < size; ++i) keys[i] = key_of(x, size, NI, i, q, w, periodic);
+}
+
+// The path without a tree: every key (invalid slots +inf), then smallest_row.
+void nearest_all(const float* x, const bool* valid, int64_t size, int64_t n, const float* q,
+                 const float* w, uint64_t periodic, int64_t k, int32_t* out,
+                 std::vector<float>& keys, std::vector<Candidate<float>>& scratch) {
+  keys.resize(size);
+  float* const key = keys.data();
+  switch (n) {  // the common input counts, their loops unrolled
+    case 1: all_keys<1>(x, size, q, w, periodic, key); break;
+    case 2: all_keys<2>(x, size, q, w, periodic, key); break;
+    case 3: all_keys<3>(x, size, q, w, periodic, key); break;
+    case 4: all_keys<4>(x, size, q, w, periodic, key); break;
+    case 5: all_keys<5>(x, size, q, w, periodic, key); break;
+    case 6: all_keys<6>(x, size, q, w, periodic, key); break;
+    case 7: all_keys<7>(x, size, q, w, periodic, key); break;
+    case 8: all_keys<8>(x, size, q, w, periodic, key); break;
+    default:
+      for (int64_t i = 0; i < size; ++i) key[i] = key_of(x, size, n, i, q, w, periodic);
+  }
+  for (int64_t i = 0; i < size; ++i) key[i] = valid[i] ? key[i] : std::numeric_limits<float>::infinity();
+  smallest_row(key, size, k, out, scratch);
+}
+
+// The pool of a query: the (key, slot) pairs of the samples it has read, in blocks of kLanes
+// (the entries past ``m`` are padding).
+struct Pool {
+  int32_t* keys;
+  int32_t* slots;
+  int64_t m = 0;
+
+  // Pads the last block with keys above every key (kTop), which no count below counts.
+  void pad() {
+    for (int64_t i = m; i < whole(m); ++i) keys[i] = kTop;
+  }
+  // The number of keys at or below t (t < kTop).
+  int32_t at_most(int32_t t) const {
+    v8i count = {};
+    for (int64_t i = 0; i < m; i += kLanes) count -= load8(keys + i) <= t;
+    int32_t total = 0;
+    for (int l = 0; l < kLanes; ++l) total += count[l];
+    return total;
+  }
+  // The least and the largest key (m >= 1).
+  std::pair<int32_t, int32_t> range() const {
+    const v8i top = v8i{} + kTop;
+    v8i low = top, high = -top;
+    const int64_t blocks = m / kLanes * kLanes;
+    for (int64_t i = 0; i < blocks; i += kLanes) {
+      const v8i key = load8(keys + i);
+      low = key < low ? key : low, high = key > high ? key : high;
+    }
+    int32_t least = lane_min(low), largest = lane_max(high);
+    for (int64_t i = blocks; i < m; ++i) least = std::min(least, keys[i]), largest = std::max(largest, keys[i]);
+    return {least, largest};
+  }
+  // An upper bound on the K-th smallest key (m >= K) by bisection of [lo, hi] (at most lo - 1
+  // is below, at most hi is at least K): the least with K at or below it (``coarse``: once the
+  // range is below 2^15, about 0.4% of the key, its upper end).
+  int32_t kth(int64_t k, int32_t lo, int32_t hi, bool coarse) const {
+    while (lo < hi && !(coarse && int64_t{hi} - lo < (1 << 15))) {
+      const int32_t mid = static_cast<int32_t>(lo + ((int64_t{hi} - lo) >> 1));
+      if (at_most(mid) >= k) hi = mid;
+      else lo = mid + 1;
+    }
+    return hi;
+  }
+  // Keeps the entries whose key is at most ``kth``, in order.
+  void keep(int32_t kth) {
+    int64_t kept = 0;
+    for (int64_t i = 0; i < m; i += kLanes) {
+      const v8i key = load8(keys + i), slot = load8(slots + i);
+      unsigned in = lanes_of(key <= kth);
+      while (in) {
+        const int l = __builtin_ctz(in);
+        in &= in - 1;
+        keys[kept] = key[l], slots[kept] = slot[l], ++kept;  // kept <= i + l: read already
+      }
+    }
+    m = kept;
+    pad();
+  }
+};
+
+// Each leaf's bound, into ``bound`` (whole blocks, the padding +inf): sum_j (|w_j| (gap_j -
+// margin_j))^2, shrunk, with gap_j the distance from q_j to the box (round the circle too for an
+// angle) and the margins the roundings of the keys' offsets; a bound below 1e-30 counts as 0
+// (denormals flush to zero in XLA's threads). It bounds the keys of the box's samples from below.
+template <int NI>
+void leaf_bounds(const Tree& t, const float* q, const float* w, uint64_t periodic, float* bound) {
+  const float eps = std::numeric_limits<float>::epsilon();
+  const float two_pi = static_cast<float>(6.283185307179586);
+  const int64_t leaves = t.leaves;
+  for (int64_t l = 0; l < whole(leaves); ++l) bound[l] = 0.0f;
+  for (int j = 0; j < NI; ++j) {
+    const float* lo = t.lo.data() + j * leaves;
+    const float* hi = t.hi.data() + j * leaves;
+    const float qj = q[j], wj = std::fabs(w[j]), scale = 16 * eps * (std::fabs(q[j]) + 16.0f);
+    const bool angle = periodic >> j & 1;
+    for (int64_t l = 0; l < leaves; ++l) {
+      float gap = std::max(0.0f, std::max(lo[l] - qj, qj - hi[l]));
+      const float up = std::max(0.0f, std::max(lo[l] + two_pi - qj, qj - (hi[l] + two_pi)));
+      const float down = std::max(0.0f, std::max(lo[l] - two_pi - qj, qj - (hi[l] - two_pi)));
+      gap = angle ? std::min(gap, std::min(up, down)) : gap;
+      const float margin = std::fma(std::max(std::fabs(lo[l]), std::fabs(hi[l])), 16 * eps, scale);
+      const float tj = wj * std::max(0.0f, gap - margin);
+      bound[l] = std::fma(tj, tj, bound[l]);
+    }
+  }
+  const float shrink = 1.0f - (4 * NI + 16) * eps;
+  for (int64_t l = 0; l < leaves; ++l) {
+    const float b = bound[l] * shrink;
+    bound[l] = b >= 1e-30f ? b : 0.0f;
+  }
+  for (int64_t l = leaves; l < whole(leaves); ++l) bound[l] = std::numeric_limits<float>::infinity();
+}
+
+// The first leaf of the least bound (bounds in whole blocks), -1 if none is finite.
+inline int64_t nearest_leaf(const float* bound, int64_t leaves) {
+  v8f low = load8(bound);
+  for (int64_t l = kLanes; l < whole(leaves); l += kLanes) low = low < load8(bound + l) ? low : load8(bound + l);
+  float least = low[0];
+  for (int l = 1; l < kLanes; ++l) least = std::min(least, low[l]);
+  if (!std::isfinite(least)) return -1;
+  for (int64_t l = 0;; l += kLanes)
+    if (const unsigned at = lanes_of(load8(bound + l) == least)) return l + __builtin_ctz(at);
+}
+
+// (key, slot) as one integer, ordered as smallest_row orders candidates (keys not negative).
+inline int64_t pack(int32_t key, int32_t slot) {
+  return static_cast<int64_t>(key) << 32 | static_cast<uint32_t>(slot);
+}
+
+typedef int64_t v4l __attribute__((vector_size(32)));
+
+// The K smallest of the distinct values v[0 .. m), ascending, into ``best`` (m >= K; v has room
+// for a block of 4 more): each value's rank counted against all, without a branch on the data.
+inline void smallest_of(int64_t* v, int64_t m, int64_t k, int64_t* best) {
+  const int64_t blocks = (m + 3) / 4 * 4;
+  for (int64_t b = m; b < blocks; ++b) v[b] = std::numeric_limits<int64_t>::max();
+  for (int64_t a = 0; a < m; ++a) {
+    const v4l va = v4l{} + v[a];
+    v4l below = {};
+    for (int64_t b = 0; b < blocks; b += 4) {
+      v4l vb;
+      std::memcpy(&vb, v + b, sizeof vb);
+      below -= vb < va;
+    }
+    const int64_t rank = below[0] + below[1] + below[2] + below[3];
+    if (rank < k) best[rank] = v[a];
+  }
 }
 
 // The tree's search for one query; false where it does not apply (then the full search).
 template <int NI>
-bool nearest_tree(const Tree& t, const float* x, const bool* valid, const float* q,
-                  const float* w, uint64_t periodic, int64_t k, int32_t* out) {
-  constexpr int64_t kMaxLeaves = 1024, kEarly = 3;
-  if (t.leaves < 1 || t.leaves > kMaxLeaves || t.count < k || k > 64) return false;
+bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t periodic, int64_t k,
+                  int32_t* out) {
+  constexpr int64_t kMaxLeaves = 1024, kEarly = 3, kMaxK = 64;
+  if (t.leaves < 1 || t.leaves > kMaxLeaves || t.count < k || k > kMaxK) return false;
   for (int j = 0; j < NI; ++j)
     if (!std::isfinite(q[j]) || !std::isfinite(w[j])) return false;
-  const int64_t padded = (t.leaves + 15) / 16 * 16;
-  // Each leaf's bound: sum_j (|w_j| (gap_j - margin_j))^2, shrunk, with gap_j the distance from
-  // q_j to the box (round the circle too for an angle) and the margins the roundings of the
-  // keys' offsets; a bound below 1e-30 counts as 0 (denormals flush to zero in XLA's threads).
-  alignas(64) float bound[kMaxLeaves];
-  const float eps = std::numeric_limits<float>::epsilon();
-  const __m512 zero = _mm512_setzero_ps(), two_pi = _mm512_set1_ps(static_cast<float>(6.283185307179586));
-  for (int64_t l = 0; l < padded; l += 16) {
-    __m512 total = zero;
-    for (int j = 0; j < NI; ++j) {
-      const __m512 lo = _mm512_loadu_ps(t.lo.data() + j * padded + l);
-      const __m512 hi = _mm512_loadu_ps(t.hi.data() + j * padded + l);
-      const __m512 qj = _mm512_set1_ps(q[j]);
-      __m512 gap = _mm512_max_ps(zero, _mm512_max_ps(_mm512_sub_ps(lo, qj), _mm512_sub_ps(qj, hi)));
-      if (periodic >> j & 1) {
-        const __m512 up = _mm512_max_ps(zero, _mm512_max_ps(_mm512_sub_ps(_mm512_add_ps(lo, two_pi), qj), _mm512_sub_ps(qj, _mm512_add_ps(hi, two_pi))));
-        const __m512 down = _mm512_max_ps(zero, _mm512_max_ps(_mm512_sub_ps(_mm512_sub_ps(lo, two_pi), qj), _mm512_sub_ps(qj, _mm512_sub_ps(hi, two_pi))));
-        gap = _mm512_min_ps(gap, _mm512_min_ps(up, down));
-      }
-      const float scale = std::fabs(q[j]) + 16.0f;
-      const __m512 margin = _mm512_fmadd_ps(_mm512_max_ps(_mm512_abs_ps(lo), _mm512_abs_ps(hi)), _mm512_set1_ps(16 * eps), _mm512_set1_ps(16 * eps * scale));
-      const __m512 tj = _mm512_mul_ps(_mm512_set1_ps(std::fabs(w[j])), _mm512_max_ps(zero, _mm512_sub_ps(gap, margin)));
-      total = _mm512_fmadd_ps(tj, tj, total);
-    }
-    total = _mm512_mul_ps(total, _mm512_set1_ps(1.0f - (4 * NI + 16) * eps));
-    total = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(total, _mm512_set1_ps(1e-30f), _CMP_GE_OQ), total);
-    const int64_t real = t.leaves - l;  // the padding's lanes: +inf (their boxes give NaN)
-    const __mmask16 leaf = real >= 16 ? 0xffff : static_cast<__mmask16>((1u << real) - 1);
-    _mm512_store_ps(bound + l, _mm512_mask_blend_ps(leaf, _mm512_set1_ps(std::numeric_limits<float>::infinity()), total));
-  }
-  __m512 qv[NI], wv[NI];
-  for (int j = 0; j < NI; ++j) qv[j] = _mm512_set1_ps(q[j]), wv[j] = _mm512_set1_ps(w[j]);
-  // The pool: the samples scanned, at or below the K-th key found before them.
+  alignas(32) float bound[kMaxLeaves + kLanes];
+  leaf_bounds<NI>(t, q, w, periodic, bound);
   thread_local std::vector<int32_t> pool_keys, pool_slots;
-  pool_keys.resize(t.count + kDirty + 32);  // room for a last whole vector
-  pool_slots.resize(t.count + kDirty + 32);
-  int32_t* const keys = pool_keys.data();
-  int32_t* const slots = pool_slots.data();
-  int64_t m = 0;
-  int32_t kth = std::numeric_limits<int32_t>::max();
-  auto visit = [&](int64_t l) {
-    for (int64_t i = t.start[l]; i < t.start[l + 1]; i += 16) {
-      const int64_t left = t.start[l + 1] - i;
-      const __mmask16 live = left >= 16 ? 0xffff : static_cast<__mmask16>((1u << left) - 1);
-      const __m512i key = keys16<NI, true>(t.inputs.data(), nullptr, t.count, i, live, qv, wv, periodic);
-      const __mmask16 alive = _mm_mask_cmpeq_epi8_mask(live, _mm_loadu_si128(reinterpret_cast<const __m128i*>(t.dead.data() + i)), _mm_setzero_si128());
-      const __mmask16 in = _mm512_mask_cmple_epi32_mask(alive, key, _mm512_set1_epi32(kth));
-      const __m512i slot = _mm512_maskz_loadu_epi32(live, t.slots.data() + i);
-      _mm512_storeu_si512(keys + m, _mm512_maskz_compress_epi32(in, key));
-      _mm512_storeu_si512(slots + m, _mm512_maskz_compress_epi32(in, slot));
-      m += __builtin_popcount(in);
-    }
-  };
+  pool_keys.resize(t.count + kDirty + 2 * kLanes);  // every sample at most once, and a block
+  pool_slots.resize(t.count + kDirty + 2 * kLanes);
+  Pool pool{pool_keys.data(), pool_slots.data()};
   // The slots changed since the tree was built, directly.
-  if (t.fresh > 0) {
-    const __mmask16 live = static_cast<__mmask16>((1u << t.fresh) - 1);
-    _mm512_storeu_si512(keys, keys16<NI, true>(t.fresh_inputs, nullptr, 16, 0, live, qv, wv, periodic));
-    _mm512_storeu_si512(slots, _mm512_load_si512(t.fresh_slots));
-    m = t.fresh;
+  for (int64_t i = 0; i < t.fresh; i += kLanes) {
+    store8(pool.keys + i, keys8<NI>(t.fresh_inputs, kDirty, i, q, w, periodic));
+    store8(pool.slots + i, load8(t.fresh_slots + i));
   }
+  pool.m = t.fresh;
   // The few leaves of the smallest bounds first, whole (a leaf holds K samples at least): the
-  // K-th key among them bounds the K-th key overall, closely. Then every other leaf whose box
-  // lies within it.
-  alignas(64) float left_out[kMaxLeaves];
-  std::copy(bound, bound + padded, left_out);
-  for (int64_t e = 0; e < std::min<int64_t>(kEarly, t.leaves); ++e) {
-    __m512 low = _mm512_set1_ps(std::numeric_limits<float>::infinity());
-    for (int64_t l = 0; l < padded; l += 16) low = _mm512_min_ps(low, _mm512_load_ps(left_out + l));
-    const __m512 least = _mm512_set1_ps(_mm512_reduce_min_ps(low));
-    int64_t nearest = -1;
-    for (int64_t l = 0; l < padded && nearest < 0; l += 16) {
-      const __mmask16 at = _mm512_cmp_ps_mask(_mm512_load_ps(left_out + l), least, _CMP_EQ_OQ);
-      if (at) nearest = l + __builtin_ctz(at);
+  // K-th key among them bounds the K-th key overall, closely.
+  for (int64_t e = 0; e < std::min(kEarly, t.leaves); ++e) {
+    const int64_t l = nearest_leaf(bound, t.leaves);
+    if (l < 0) return false;
+    bound[l] = std::numeric_limits<float>::infinity();  // visited
+    for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
+      store8(pool.keys + pool.m, keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p));
+      store8(pool.slots + pool.m, load8(t.slots.data() + p));
+      pool.m += std::min(kLanes, t.start[l + 1] - p);
     }
-    if (nearest < 0 || nearest >= t.leaves) break;  // no leaf left
-    visit(nearest);
-    left_out[nearest] = std::numeric_limits<float>::infinity();
   }
-  if (m < k) return false;  // (dead samples in them)
-  kth = kth_smallest(keys, m, k, true);  // within 1% above the K-th key of these samples
+  if (pool.m < k) return false;  // (a tree built for a smaller K)
+  pool.pad();
+  const auto [lo, hi] = pool.range();
+  const int32_t kth = pool.kth(k, lo, hi, true);  // within 0.4% above these samples' K-th key
   float kth_value;
-  std::memcpy(&kth_value, &kth, sizeof kth_value);  // keys are not negative: their bits
-  if (!std::isfinite(kth_value)) return false;
-  m = compact(keys, slots, m, kth);
-  for (int64_t l = 0; l < t.leaves; ++l)
-    if (left_out[l] <= kth_value) visit(l);
-  if (m > k + 8) m = compact(keys, slots, m, kth_smallest(keys, m, k));  // K, and any ties
-  // The K samples of the smallest (key, slot) among them.
-  if (m > 2 * 64) return false;  // a tie of many: the full search
-  alignas(64) uint64_t pairs[2 * 64 + 8], best[64];
-  const int64_t chosen = m;
-  for (int64_t i = 0; i < chosen; ++i) pairs[i] = pack(keys[i], slots[i]);
-  smallest_of(pairs, chosen, k, best);
-  for (int64_t j = 0; j < k; ++j) out[j] = static_cast<int32_t>(best[j] & 0xffffffffu);
+  std::memcpy(&kth_value, &kth, sizeof kth_value);
+  if (!std::isfinite(kth_value)) return false;  // (fewer than K samples in them: left out)
+  pool.keep(kth);
+  // Then every other leaf whose box lies within that bound: its samples at or below it.
+  for (int64_t l0 = 0; l0 < t.leaves; l0 += kLanes) {
+    unsigned near = lanes_of(load8(bound + l0) <= kth_value);
+    while (near) {
+      const int64_t l = l0 + __builtin_ctz(near);
+      near &= near - 1;
+      for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
+        const v8i key = keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p);
+        const int64_t left = t.start[l + 1] - p;
+        unsigned in = lanes_of(key <= kth) & (left >= kLanes ? 0xffu : (1u << left) - 1);
+        while (in) {
+          const int i = __builtin_ctz(in);
+          in &= in - 1;
+          pool.keys[pool.m] = key[i], pool.slots[pool.m] = t.slots[p + i], ++pool.m;
+        }
+      }
+    }
+  }
+  pool.pad();
+  if (pool.m > k + 8) {  // the K-th key, closely, then exactly where many are close to it
+    const int32_t near_kth = pool.kth(k, pool.range().first, kth, true);
+    pool.keep(near_kth);
+    if (pool.m > k + 8) pool.keep(pool.kth(k, pool.range().first, near_kth, false));
+  }
+  // The K samples of the smallest (key, slot) among them (K and any tied at the K-th key).
+  if (pool.m > 2 * kMaxK) return false;  // a tie of many: the full search
+  int64_t pairs[2 * kMaxK + 4], best[kMaxK];
+  for (int64_t i = 0; i < pool.m; ++i) pairs[i] = pack(pool.keys[i], pool.slots[i]);
+  smallest_of(pairs, pool.m, k, best);
+  for (int64_t j = 0; j < k; ++j) out[j] = static_cast<int32_t>(best[j] & 0xffffffff);
   return true;
 }
 
 constexpr int64_t kTrees = 64;  // memories per thread: the micro-batches' runs, and more
 
-// The tree's search where there is a tree and it serves, else the full vectorised search; false
-// where neither applies (then nearest_all).
-template <int NI>
-bool search_fast(const Tree* tree, const float* x, const bool* valid, int64_t size,
-                 const float* q, const float* w, uint64_t periodic, int64_t k, int32_t* out,
-                 std::vector<int32_t>& keys, std::vector<int32_t>& picked) {
-  return (tree && nearest_tree<NI>(*tree, x, valid, q, w, periodic, k, out)) ||
-         nearest_fast<NI>(x, valid, size, q, w, periodic, k, out, keys, picked);
+// The tree's search with the input count fixed at compile time (its loops unrolled); false where
+// there is no tree or it does not serve (then nearest_all).
+bool search_tree(const Tree* tree, int64_t n, const float* q, const float* w, uint64_t periodic,
+                 int64_t k, int32_t* out) {
+  if (!tree) return false;
+  switch (n) {
+    case 1: return nearest_tree<1>(*tree, q, w, periodic, k, out);
+    case 2: return nearest_tree<2>(*tree, q, w, periodic, k, out);
+    case 3: return nearest_tree<3>(*tree, q, w, periodic, k, out);
+    case 4: return nearest_tree<4>(*tree, q, w, periodic, k, out);
+    case 5: return nearest_tree<5>(*tree, q, w, periodic, k, out);
+    case 6: return nearest_tree<6>(*tree, q, w, periodic, k, out);
+    case 7: return nearest_tree<7>(*tree, q, w, periodic, k, out);
+    case 8: return nearest_tree<8>(*tree, q, w, periodic, k, out);
+    default: return false;
+  }
 }
 
-#else
-constexpr bool kFastSearch = false;
-#endif
 
 // The leading (batch) dimensions of an argument: those before its last ``base`` ones. Under
 // vmap_method="expand_dims" every argument has as many as the result, each of the result's size
@@ -651,28 +705,87 @@ inline void next_index(std::vector<int64_t>& index, const std::vector<int64_t>& 
   }
 }
 
+// The trees of this thread, by position in a call's batch of memories.
+std::vector<Tree>& trees_here() {
+  thread_local std::vector<Tree> trees(kTrees);  // devices call from their own threads
+  return trees;
+}
+
+// Versions of trees, unique in the process: a token names one tree in one state.
+std::atomic<uint64_t> next_version{1};
+
+// The tree of position rx made to match the memory (patched or built again); a new version.
+Tree& checked_tree(int64_t rx, const float* x, const bool* valid, int64_t n, int64_t size,
+                   const float* w, int64_t k) {
+  Tree& t = trees_here()[rx];
+  if (!update_dirty(t, x, valid, n, size, k)) build_tree(t, x, valid, n, size, w, k);
+  t.version = next_version.fetch_add(1);
+  return t;
+}
+
+inline bool tree_serves(int64_t rx, int64_t rv, int64_t n, int64_t k) {
+  return rx < kTrees && rv == rx && k <= 64 && n <= 8;
+}
+
+inline uint64_t token_of(const int32_t* t) {
+  return static_cast<uint64_t>(static_cast<uint32_t>(t[0])) << 32 | static_cast<uint32_t>(t[1]);
+}
+
+// vgbp_prepare_f32(x, valid, w) -> token: checks (or builds) the tree of each memory of the batch
+// once, for the many searches that follow before it changes (the planner's 20 calls a step).
+// The token is the tree's version; a search given it skips the check as long as the tree is
+// still in that version (``nearest``). Token 0 is never issued.
+ffi::Error prepare(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> valid, ffi::Buffer<ffi::F32> w,
+                   ffi::ResultBuffer<ffi::S32> out, int64_t k) {
+  const auto od = out->dimensions(), xd = x.dimensions();
+  if (od.size() < 1 || od.back() != 2 || xd.size() != od.size() + 1)
+    return ffi::Error::InvalidArgument("prepare: x needs rank >= 2, the token (..., 2)");
+  const int64_t n = xd[xd.size() - 2], size = xd.back();
+  const std::vector<int64_t> lead(od.begin(), od.end() - 1);
+  const Batch bx = batch_of(xd, 2, lead), bv = batch_of(valid.dimensions(), 1, lead),
+              bw = batch_of(w.dimensions(), 1, lead);
+  if (!(bx.ok && bv.ok && bw.ok) || n < 1 || n > 64 || k < 1 || k > size ||
+      size > std::numeric_limits<int32_t>::max() - 16 || valid.dimensions().back() != size ||
+      w.dimensions().back() != n)
+    return ffi::Error::InvalidArgument("prepare: inconsistent shapes");
+  int64_t rows = 1;
+  for (int64_t d : lead) rows *= d;
+  std::vector<int64_t> index(lead.size(), 0);
+  for (int64_t r = 0; r < rows; ++r, next_index(index, lead)) {
+    const int64_t rx = row_of(bx, index), rv = row_of(bv, index);
+    uint64_t version = 0;
+    if (tree_serves(rx, rv, n, k)) {
+      const float* wr = w.typed_data() + row_of(bw, index) * n;
+      version = checked_tree(rx, x.typed_data() + rx * n * size, valid.typed_data() + rv * size, n,
+                             size, wr, k).version;
+    }
+    out->typed_data()[2 * r] = static_cast<int32_t>(version >> 32);
+    out->typed_data()[2 * r + 1] = static_cast<int32_t>(version & 0xffffffffu);
+  }
+  return ffi::Error::Success();
+}
+
 ffi::Error nearest(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> valid, ffi::Buffer<ffi::F32> w,
-                   ffi::Buffer<ffi::F32> q, ffi::ResultBuffer<ffi::S32> out, int64_t periodic) {
+                   ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::S32> token,
+                   ffi::ResultBuffer<ffi::S32> out, int64_t periodic) {
   const auto od = out->dimensions(), xd = x.dimensions();
   if (od.size() < 1 || xd.size() != od.size() + 1)
     return ffi::Error::InvalidArgument("nearest: x needs rank >= 2, the result one less");
   const int64_t k = od.back(), n = xd[xd.size() - 2], size = xd.back();
   const std::vector<int64_t> lead(od.begin(), od.end() - 1);
   const Batch bx = batch_of(xd, 2, lead), bv = batch_of(valid.dimensions(), 1, lead),
-              bw = batch_of(w.dimensions(), 1, lead), bq = batch_of(q.dimensions(), 1, lead);
-  if (!(bx.ok && bv.ok && bw.ok && bq.ok) || n < 1 || n > 64 || k < 1 || k > size ||
+              bw = batch_of(w.dimensions(), 1, lead), bq = batch_of(q.dimensions(), 1, lead),
+              bt = batch_of(token.dimensions(), 1, lead);
+  if (!(bx.ok && bv.ok && bw.ok && bq.ok && bt.ok) || n < 1 || n > 64 || k < 1 || k > size ||
       size > std::numeric_limits<int32_t>::max() - 16 || valid.dimensions().back() != size ||
-      w.dimensions().back() != n || q.dimensions().back() != n)
+      w.dimensions().back() != n || q.dimensions().back() != n || token.dimensions().back() != 2)
     return ffi::Error::InvalidArgument("nearest: inconsistent shapes");
   int64_t rows = 1;
   for (int64_t d : lead) rows *= d;
-  thread_local std::vector<float> keys;  // devices call from their own threads
-  thread_local std::vector<int32_t> order_keys, picked;
+  thread_local std::vector<float> keys;
   thread_local std::vector<Candidate<float>> scratch;
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
-  thread_local std::vector<Tree> trees(kTrees);
+  std::vector<Tree>& trees = trees_here();
   std::vector<char> checked(kTrees, 0);  // the memories (by row) whose tree this call checked
-#endif
   std::vector<int64_t> index(lead.size(), 0);
   for (int64_t r = 0; r < rows; ++r, next_index(index, lead)) {
     const int64_t rx = row_of(bx, index), rv = row_of(bv, index);
@@ -682,30 +795,17 @@ ffi::Error nearest(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> valid, ffi::B
     const float* qr = q.typed_data() + row_of(bq, index) * n;
     int32_t* o = out->typed_data() + r * k;
     const auto ps = static_cast<uint64_t>(periodic);
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
     Tree* tree = nullptr;  // this position's tree, if it can serve
-    if (rx < kTrees && rv == rx && k <= 64 && n <= 8) {
+    if (tree_serves(rx, rv, n, k)) {
+      // The tree as ``prepare`` left it for this memory (the token names its version), or this
+      // position's memory of the last calls, checked once a call.
+      const bool prepared = trees[rx].version == token_of(token.typed_data() + 2 * row_of(bt, index));
+      if (!prepared && !checked[rx]) checked_tree(rx, xr, vr, n, size, wr, k);
+      checked[rx] = 1;
       tree = &trees[rx];
-      if (!checked[rx]) {  // this position's memory of the last calls, a few slots changed?
-        if (!update_dirty(*tree, xr, vr, n, size)) build_tree(*tree, xr, vr, n, size, wr, k);
-        checked[rx] = 1;
-      }
     }
-    bool done = false;
-    switch (n) {  // the common input counts, each compiled with its loops unrolled
-      case 1: done = search_fast<1>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 2: done = search_fast<2>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 3: done = search_fast<3>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 4: done = search_fast<4>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 5: done = search_fast<5>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 6: done = search_fast<6>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 7: done = search_fast<7>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      case 8: done = search_fast<8>(tree, xr, vr, size, qr, wr, ps, k, o, order_keys, picked); break;
-      default: break;
-    }
-    if (done) continue;
-#endif
-    nearest_all(xr, vr, size, n, qr, wr, ps, k, o, keys, scratch);
+    if (!search_tree(tree, n, qr, wr, ps, k, o))
+      nearest_all(xr, vr, size, n, qr, wr, ps, k, o, keys, scratch);
   }
   return ffi::Error::Success();
 }
@@ -727,8 +827,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(vgbp_nearest_f32, nearest,
                                   .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Attr<int64_t>("periodic"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(vgbp_prepare_f32, prepare,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Attr<int64_t>("k"));
 
-// Whether vgbp_nearest_f32 has its fast path here (it is compiled for this processor).
-extern "C" int vgbp_nearest_fast() { return kFastSearch; }
