@@ -205,18 +205,21 @@ inline float key_of(const float* x, int64_t size, int64_t n, int64_t i, const fl
 // ---- The k-d tree: the planner queries one memory hundreds of times before it changes ----
 //
 // A tree of the memory's valid samples (median splits along the input of the largest scaled
-// spread, down to leaves of K to 2K - 1 samples, each with its bounding box) answers a query from
-// the few leaves near it: the three leaves of the smallest distance bounds first, whole, whose
-// K-th key bounds the K-th key overall; then every other leaf whose box lies within that bound
-// (a box's distance bounds its samples' keys from below: a key's terms are not negative). Exact:
-// the same indices as the full search, whatever the tree.
+// spread, down to leaves of 1.5K to 3K - 1 samples, each with its bounding box) answers a query
+// from the few leaves near it: the three leaves of the smallest distance bounds first, whole,
+// whose K-th key bounds the K-th key overall; then every other leaf whose box lies within that
+// bound (a box's distance bounds its samples' keys from below: a key's terms are not negative).
+// Exact: the same indices as the full search, whatever the tree.
 //
 // A tree is kept per thread for each position (up to kTrees) of a call's batch of memories, with
-// a copy of the memory it was built from. A later call compares its memory there with the copy
-// bit for bit: the slots that differ (the samples inserted since, at most kDirty) are left out of
-// the tree and searched directly; more, or another shape, and the tree is built again. So the
-// planner's 20 calls a step share one tree per memory, and a tree lasts 16 insertions. A call on
-// another thread (or a memory at another position) builds its own: slower, never wrong.
+// a copy of the memory it was built from. The memory is compared with the copy bit for bit: the
+// slots that differ (the samples inserted since, at most kDirty) are left out of the tree and
+// searched directly; more, or another shape or K, and the tree is built again. A tree lasts 16
+// insertions. The comparison is made once a call, or once for many calls by vgbp_prepare_f32,
+// whose token (the tree's version, unique in the process) lets the searches that carry it skip
+// it while the tree is unchanged: the planner's 20 calls a step. A call on another thread (or a
+// memory at another position, or a stale token) compares and builds its own: slower, never
+// wrong.
 //
 // Its loops run eight lanes at a time in GCC's and Clang's vector types, which the compiler
 // emits as the processor's vector instructions (-march=native: AVX2 or AVX-512, NEON), with two
@@ -350,7 +353,7 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
   while (!todo.empty()) {
     const auto [a, b] = todo.back();
     todo.pop_back();
-    if (b - a < 2 * k) {
+    if (b - a < 3 * k) {  // leaves of 1.5K to 3K - 1 samples
       if (b > a) t.start.push_back(static_cast<int32_t>(a));
       continue;
     }
@@ -576,6 +579,19 @@ inline void smallest_of(int64_t* v, int64_t m, int64_t k, int64_t* best) {
   }
 }
 
+// Asks the processor to bring a leaf's samples into the cache (its inputs, slots and marks),
+// before they are read: the leaves a query reads are known before it reads them.
+inline void fetch_leaf(const Tree& t, int64_t l) {
+  const int64_t a = t.start[l], b = t.start[l + 1];
+  auto lines = [a, b](const void* base, int64_t bytes) {
+    const char* p = static_cast<const char*>(base);
+    for (int64_t o = a * bytes; o < b * bytes; o += 64) __builtin_prefetch(p + o);
+  };
+  for (int64_t j = 0; j < t.n; ++j) lines(t.inputs.data() + j * t.count, sizeof(float));
+  lines(t.slots.data(), sizeof(int32_t));
+  lines(t.dead.data(), sizeof(int32_t));
+}
+
 // The tree's search for one query; false where it does not apply (then the full search).
 template <int NI>
 bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t periodic, int64_t k,
@@ -598,10 +614,16 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
   pool.m = t.fresh;
   // The few leaves of the smallest bounds first, whole (a leaf holds K samples at least): the
   // K-th key among them bounds the K-th key overall, closely.
-  for (int64_t e = 0; e < std::min(kEarly, t.leaves); ++e) {
-    const int64_t l = nearest_leaf(bound, t.leaves);
-    if (l < 0) return false;
-    bound[l] = std::numeric_limits<float>::infinity();  // visited
+  int64_t early[kEarly];
+  const int64_t n_early = std::min(kEarly, t.leaves);
+  for (int64_t e = 0; e < n_early; ++e) {
+    early[e] = nearest_leaf(bound, t.leaves);
+    if (early[e] < 0) return false;
+    bound[early[e]] = std::numeric_limits<float>::infinity();  // visited
+    fetch_leaf(t, early[e]);
+  }
+  for (int64_t e = 0; e < n_early; ++e) {
+    const int64_t l = early[e];
     for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
       store8(pool.keys + pool.m, keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p));
       store8(pool.slots + pool.m, load8(t.slots.data() + p));
@@ -617,11 +639,19 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
   if (!std::isfinite(kth_value)) return false;  // (fewer than K samples in them: left out)
   pool.keep(kth);
   // Then every other leaf whose box lies within that bound: its samples at or below it.
+  int32_t near[kMaxLeaves];
+  int64_t n_near = 0;
   for (int64_t l0 = 0; l0 < t.leaves; l0 += kLanes) {
-    unsigned near = lanes_of(load8(bound + l0) <= kth_value);
-    while (near) {
-      const int64_t l = l0 + __builtin_ctz(near);
-      near &= near - 1;
+    unsigned in = lanes_of(load8(bound + l0) <= kth_value);
+    while (in) {
+      near[n_near++] = static_cast<int32_t>(l0 + __builtin_ctz(in));
+      in &= in - 1;
+    }
+  }
+  for (int64_t i = 0; i < n_near; ++i) fetch_leaf(t, near[i]);
+  for (int64_t i0 = 0; i0 < n_near; ++i0) {
+    {
+      const int64_t l = near[i0];
       for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
         const v8i key = keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p);
         const int64_t left = t.start[l + 1] - p;
