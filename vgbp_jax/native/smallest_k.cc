@@ -292,8 +292,8 @@ struct Tree {
 constexpr int64_t kDirty = 16;
 
 // Finds the slots where the memory differs from the tree's; false if more than kDirty (or
-// another shape or K): then the tree must be built again. Compared bit for bit, 64 slots at a time
-// (a NaN equals itself, -0 differs from +0).
+// another shape or K): then the tree must be built again. Compared bit for bit, 64 slots at a
+// time (a NaN equals itself, -0 differs from +0).
 bool update_dirty(Tree& t, const float* x, const bool* valid, int64_t n, int64_t size, int64_t k) {
   if (t.n != n || t.size != size || t.k != k) return false;
   auto leave_out = [&t](int32_t slot, bool out) {  // a slot's sample in or out of its leaf
@@ -446,7 +446,8 @@ void nearest_all(const float* x, const bool* valid, int64_t size, int64_t n, con
     default:
       for (int64_t i = 0; i < size; ++i) key[i] = key_of(x, size, n, i, q, w, periodic);
   }
-  for (int64_t i = 0; i < size; ++i) key[i] = valid[i] ? key[i] : std::numeric_limits<float>::infinity();
+  for (int64_t i = 0; i < size; ++i)
+    key[i] = valid[i] ? key[i] : std::numeric_limits<float>::infinity();
   smallest_row(key, size, k, out, scratch);
 }
 
@@ -479,7 +480,8 @@ struct Pool {
       low = key < low ? key : low, high = key > high ? key : high;
     }
     int32_t least = lane_min(low), largest = lane_max(high);
-    for (int64_t i = blocks; i < m; ++i) least = std::min(least, keys[i]), largest = std::max(largest, keys[i]);
+    for (int64_t i = blocks; i < m; ++i)
+      least = std::min(least, keys[i]), largest = std::max(largest, keys[i]);
     return {least, largest};
   }
   // An upper bound on the K-th smallest key (m >= K) by bisection of [lo, hi] (at most lo - 1
@@ -540,13 +542,17 @@ void leaf_bounds(const Tree& t, const float* q, const float* w, uint64_t periodi
     const float b = bound[l] * shrink;
     bound[l] = b >= 1e-30f ? b : 0.0f;
   }
-  for (int64_t l = leaves; l < whole(leaves); ++l) bound[l] = std::numeric_limits<float>::infinity();
+  for (int64_t l = leaves; l < whole(leaves); ++l)
+    bound[l] = std::numeric_limits<float>::infinity();
 }
 
 // The first leaf of the least bound (bounds in whole blocks), -1 if none is finite.
 inline int64_t nearest_leaf(const float* bound, int64_t leaves) {
   v8f low = load8(bound);
-  for (int64_t l = kLanes; l < whole(leaves); l += kLanes) low = low < load8(bound + l) ? low : load8(bound + l);
+  for (int64_t l = kLanes; l < whole(leaves); l += kLanes) {
+    const v8f b = load8(bound + l);
+    low = b < low ? b : low;
+  }
   float least = low[0];
   for (int l = 1; l < kLanes; ++l) least = std::min(least, low[l]);
   if (!std::isfinite(least)) return -1;
@@ -592,6 +598,12 @@ inline void fetch_leaf(const Tree& t, int64_t l) {
   lines(t.dead.data(), sizeof(int32_t));
 }
 
+// The keys of the tree's eight samples from place p, kTop for those left out.
+template <int NI>
+inline v8i leaf_keys8(const Tree& t, int64_t p, const float* q, const float* w, uint64_t periodic) {
+  return keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p);
+}
+
 // The tree's search for one query; false where it does not apply (then the full search).
 template <int NI>
 bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t periodic, int64_t k,
@@ -625,7 +637,7 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
   for (int64_t e = 0; e < n_early; ++e) {
     const int64_t l = early[e];
     for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
-      store8(pool.keys + pool.m, keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p));
+      store8(pool.keys + pool.m, leaf_keys8<NI>(t, p, q, w, periodic));
       store8(pool.slots + pool.m, load8(t.slots.data() + p));
       pool.m += std::min(kLanes, t.start[l + 1] - p);
     }
@@ -649,18 +661,16 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
     }
   }
   for (int64_t i = 0; i < n_near; ++i) fetch_leaf(t, near[i]);
-  for (int64_t i0 = 0; i0 < n_near; ++i0) {
-    {
-      const int64_t l = near[i0];
-      for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
-        const v8i key = keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p);
-        const int64_t left = t.start[l + 1] - p;
-        unsigned in = lanes_of(key <= kth) & (left >= kLanes ? 0xffu : (1u << left) - 1);
-        while (in) {
-          const int i = __builtin_ctz(in);
-          in &= in - 1;
-          pool.keys[pool.m] = key[i], pool.slots[pool.m] = t.slots[p + i], ++pool.m;
-        }
+  for (int64_t i = 0; i < n_near; ++i) {
+    const int64_t l = near[i];
+    for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
+      const v8i key = leaf_keys8<NI>(t, p, q, w, periodic);
+      const int64_t left = t.start[l + 1] - p;
+      unsigned in = lanes_of(key <= kth) & (left >= kLanes ? 0xffu : (1u << left) - 1);
+      while (in) {
+        const int lane = __builtin_ctz(in);
+        in &= in - 1;
+        pool.keys[pool.m] = key[lane], pool.slots[pool.m] = t.slots[p + lane], ++pool.m;
       }
     }
   }
@@ -829,7 +839,8 @@ ffi::Error nearest(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> valid, ffi::B
     if (tree_serves(rx, rv, n, k)) {
       // The tree as ``prepare`` left it for this memory (the token names its version), or this
       // position's memory of the last calls, checked once a call.
-      const bool prepared = trees[rx].version == token_of(token.typed_data() + 2 * row_of(bt, index));
+      const int32_t* issued = token.typed_data() + 2 * row_of(bt, index);
+      const bool prepared = trees[rx].version == token_of(issued);
       if (!prepared && !checked[rx]) checked_tree(rx, xr, vr, n, size, wr, k);
       checked[rx] = 1;
       tree = &trees[rx];
