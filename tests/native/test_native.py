@@ -39,6 +39,18 @@ def reference_order(x, k):
     return np.stack([np.lexsort((np.arange(len(r)), r))[:k] for r in rows])
 
 
+def few_finite(rng, n, k):
+    """Rows of +inf (a memory's empty slots) with fewer finite entries than k, or a few more:
+    one row of finite ones only, one with a NaN among them as well, one with -inf."""
+    x = np.full((3, n), np.inf)
+    for row, count in enumerate((k // 2, k - 1, k + 2)):
+        at = rng.choice(n, min(count, n), replace=False)
+        x[row, at] = rng.standard_normal(len(at))
+    x[1, rng.integers(n)] = np.nan
+    x[2, rng.integers(n)] = -np.inf
+    return x
+
+
 @pytest.mark.skipif(not (has_compiler and native_on), reason="no C++ compiler, or VGBP_NATIVE=0")
 def test_kernel_compiles_where_a_compiler_is():
     assert native.available()
@@ -46,7 +58,7 @@ def test_kernel_compiles_where_a_compiler_is():
 
 
 @compiled
-@pytest.mark.parametrize("kind", ["normal", "ties", "specials"])
+@pytest.mark.parametrize("kind", ["normal", "ties", "specials", "few"])
 @pytest.mark.parametrize(
     ("n", "k"),
     # the paper's memories (the manipulator's: 5000, 80), each group count (64 to 512), rows too
@@ -72,6 +84,7 @@ def test_smallest_k_is_top_k(rng, kind, n, k):
         "normal": rng.standard_normal((3, n)),
         "ties": rng.integers(0, 4, (3, n)).astype(float),
         "specials": rng.choice(SPECIALS, (3, n)),
+        "few": few_finite(rng, n, k),
     }[kind].astype(np.float32)
     got = np.asarray(native.smallest_k(jnp.asarray(x), k))
     np.testing.assert_array_equal(got, top_k_indices(x, k))

@@ -129,15 +129,30 @@ void smallest_row(const T* x, int64_t n, int64_t k, int32_t* out,
   using K = decltype(order_key(T{}));
   scratch.resize(n);
   Candidate<T>* c = scratch.data();
-  int64_t m = collect(x, 0, n, bound_for(x, n, k), c, 0);
+  auto pick = [&](int64_t m) {  // the k smallest of c[0 .. m), m >= k
+    if (m > k) std::nth_element(c, c + (k - 1), c + m);
+    std::sort(c, c + k);
+    for (int64_t j = 0; j < k; ++j) out[j] = c[j].index;
+  };
+  const K bound = bound_for(x, n, k), infinite = order_key(std::numeric_limits<T>::infinity());
+  if (bound == infinite) {
+    // Fewer than k groups with a finite entry: most entries may be +inf (the empty slots of a
+    // memory that holds fewer than K samples), and all of them would be candidates. The entries
+    // below +inf, then the first +inf ones by index, as the (key, index) order has them; only
+    // NaNs (above +inf) need every entry.
+    int64_t m = collect(x, 0, n, infinite - 1, c, 0);
+    if (m >= k) return pick(m);
+    for (int64_t i = 0; i < n && m < k; ++i)
+      if (order_key(x[i]) == infinite) c[m++] = {infinite, static_cast<int32_t>(i)};
+    if (m == k) return pick(m);
+  }
+  int64_t m = collect(x, 0, n, bound, c, 0);
   // Fewer than k at or below the bound: the bound came out low. The group minima are float
   // comparisons, and under denormals-are-zero (set in XLA's compute threads) a minimum of
   // denormal entries is +0, which is none of them (hypothesis found it: k = 2 returned index 0
   // twice). Then every entry is a candidate, which is exact whatever the bound.
   if (m < k) m = collect(x, 0, n, std::numeric_limits<K>::max(), c, 0);
-  if (m > k) std::nth_element(c, c + (k - 1), c + m);
-  std::sort(c, c + k);
-  for (int64_t j = 0; j < k; ++j) out[j] = c[j].index;
+  pick(m);
 }
 
 template <ffi::DataType D>
@@ -257,6 +272,37 @@ inline unsigned lanes_of(v8i c) {
 #endif
 }
 
+// For each mask of eight lanes, the lanes it selects first (in order), then the others.
+struct CompressTable {
+  alignas(32) int32_t lanes[256][kLanes];
+  constexpr CompressTable() : lanes{} {
+    for (int mask = 0; mask < 256; ++mask) {
+      int next = 0;
+      for (int l = 0; l < kLanes; ++l)
+        if (mask >> l & 1) lanes[mask][next++] = l;
+      for (int l = 0; l < kLanes; ++l)
+        if (!(mask >> l & 1)) lanes[mask][next++] = l;
+    }
+  }
+};
+constexpr CompressTable kCompress{};
+
+// The lanes of v that ``in`` selects, moved to the front in order (the rest after them): stored
+// at p, the first popcount(in) entries are those lanes. One permute where AVX2 has it.
+inline v8i compress(v8i v, unsigned in) {
+#if defined(__AVX2__)
+  const __m256i lanes = _mm256_load_si256(reinterpret_cast<const __m256i*>(kCompress.lanes[in]));
+  return reinterpret_cast<v8i>(_mm256_permutevar8x32_epi32(reinterpret_cast<__m256i>(v), lanes));
+#else
+  v8i out;
+  for (int l = 0; l < kLanes; ++l) out[l] = v[kCompress.lanes[in][l]];
+  return out;
+#endif
+}
+
+// The lanes of a block of which only ``left`` are entries (all eight for left >= 8).
+inline unsigned first_lanes(int64_t left) { return left >= kLanes ? 0xffu : (1u << left) - 1; }
+
 inline int32_t lane_min(v8i v) {
   int32_t low = v[0];
   for (int l = 1; l < kLanes; ++l) low = std::min(low, v[l]);
@@ -272,10 +318,10 @@ struct Tree {
   std::vector<float> x;         // the memory it was built from (n x N), to recognise it
   std::vector<uint8_t> valid;
   int64_t n = 0, size = 0, k = 0, count = 0, leaves = 0;  // count: the valid samples
-  // The valid samples' inputs in leaf order (n x count), their slots, and kTop for those left
-  // out (``dirty``), else 0 (each padded with a block: a query reads whole blocks).
+  // The valid samples' inputs in leaf order (n x count) and their slots, the top bit (kOut) set
+  // for those left out (``dirty``): each padded with a block, a query reads whole blocks.
   std::vector<float> inputs;
-  std::vector<int32_t> slots, dead;
+  std::vector<int32_t> slots;
   std::vector<int32_t> start;   // leaf l: samples start[l] .. start[l + 1]
   std::vector<float> lo, hi;    // the leaves' boxes (n x leaves)
   std::vector<int32_t> position;  // slot -> its place in the leaves, -1 if none
@@ -290,6 +336,7 @@ struct Tree {
 };
 
 constexpr int64_t kDirty = 16;
+constexpr int32_t kOut = std::numeric_limits<int32_t>::min();  // a left-out sample's slot bit
 
 // Finds the slots where the memory differs from the tree's; false if more than kDirty (or
 // another shape or K): then the tree must be built again. Compared bit for bit, 64 slots at a
@@ -297,7 +344,7 @@ constexpr int64_t kDirty = 16;
 bool update_dirty(Tree& t, const float* x, const bool* valid, int64_t n, int64_t size, int64_t k) {
   if (t.n != n || t.size != size || t.k != k) return false;
   auto leave_out = [&t](int32_t slot, bool out) {  // a slot's sample in or out of its leaf
-    if (t.position[slot] >= 0) t.dead[t.position[slot]] = out ? kTop : 0;
+    if (t.position[slot] >= 0) t.slots[t.position[slot]] = out ? slot | kOut : slot;
   };
   for (int32_t slot : t.dirty) leave_out(slot, false);
   t.dirty.clear();
@@ -376,7 +423,6 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
   t.start.push_back(static_cast<int32_t>(t.count));
   t.slots = order;
   t.slots.resize(t.count + kLanes, 0);
-  t.dead.assign(t.count + kLanes, 0);
   t.position.assign(size, -1);
   for (int64_t p = 0; p < t.count; ++p) t.position[order[p]] = static_cast<int32_t>(p);
   t.dirty.clear();
@@ -484,6 +530,21 @@ struct Pool {
       least = std::min(least, keys[i]), largest = std::max(largest, keys[i]);
     return {least, largest};
   }
+  // An upper bound on the K-th smallest key (m >= K, padded), in one pass: the largest of the
+  // minima of at least K disjoint groups (lane l of every ceil(K / 8)-th block), which are K
+  // distinct entries. Cutting to it before the bisection makes each of its passes shorter.
+  int32_t group_bound(int64_t k) const {
+    const int64_t groups = (k + kLanes - 1) / kLanes;  // blocks of lanes, at most 8 (K <= 64)
+    v8i low[8];
+    for (int64_t g = 0; g < groups; ++g) low[g] = v8i{} + kTop;
+    for (int64_t i = 0, g = 0; i < m; i += kLanes, g = g + 1 < groups ? g + 1 : 0) {
+      const v8i key = load8(keys + i);
+      low[g] = key < low[g] ? key : low[g];
+    }
+    v8i high = low[0];
+    for (int64_t g = 1; g < groups; ++g) high = low[g] > high ? low[g] : high;
+    return lane_max(high);
+  }
   // An upper bound on the K-th smallest key (m >= K) by bisection of [lo, hi] (at most lo - 1
   // is below, at most hi is at least K): the least with K at or below it (``coarse``: once the
   // range is below 2^15, about 0.4% of the key, its upper end).
@@ -500,12 +561,10 @@ struct Pool {
     int64_t kept = 0;
     for (int64_t i = 0; i < m; i += kLanes) {
       const v8i key = load8(keys + i), slot = load8(slots + i);
-      unsigned in = lanes_of(key <= kth);
-      while (in) {
-        const int l = __builtin_ctz(in);
-        in &= in - 1;
-        keys[kept] = key[l], slots[kept] = slot[l], ++kept;  // kept <= i + l: read already
-      }
+      const unsigned in = lanes_of(key <= kth) & first_lanes(m - i);
+      store8(keys + kept, compress(key, in));  // kept <= i: these lanes are read already
+      store8(slots + kept, compress(slot, in));
+      kept += __builtin_popcount(in);
     }
     m = kept;
     pad();
@@ -560,32 +619,25 @@ inline int64_t nearest_leaf(const float* bound, int64_t leaves) {
     if (const unsigned at = lanes_of(load8(bound + l) == least)) return l + __builtin_ctz(at);
 }
 
-// (key, slot) as one integer, ordered as smallest_row orders candidates (keys not negative).
-inline int64_t pack(int32_t key, int32_t slot) {
-  return static_cast<int64_t>(key) << 32 | static_cast<uint32_t>(slot);
-}
-
-typedef int64_t v4l __attribute__((vector_size(32)));
-
-// The K smallest of the distinct values v[0 .. m), ascending, into ``best`` (m >= K; v has room
-// for a block of 4 more): each value's rank counted against all, without a branch on the data.
-inline void smallest_of(int64_t* v, int64_t m, int64_t k, int64_t* best) {
-  const int64_t blocks = (m + 3) / 4 * 4;
-  for (int64_t b = m; b < blocks; ++b) v[b] = std::numeric_limits<int64_t>::max();
-  for (int64_t a = 0; a < m; ++a) {
-    const v4l va = v4l{} + v[a];
-    v4l below = {};
-    for (int64_t b = 0; b < blocks; b += 4) {
-      v4l vb;
-      std::memcpy(&vb, v + b, sizeof vb);
-      below -= vb < va;
+// The slots of the K smallest (key, slot) pairs among m with distinct slots, ascending by key
+// and then slot as smallest_row orders candidates, into ``out`` (m >= K, the arrays readable to
+// a whole block): the ranks of eight pairs at a time, each counted against all, without a
+// branch on the data.
+inline void smallest_of(const int32_t* keys, const int32_t* slots, int64_t m, int64_t k,
+                        int32_t* out) {
+  for (int64_t a = 0; a < m; a += kLanes) {
+    const v8i ka = load8(keys + a), sa = load8(slots + a);
+    v8i rank = {};
+    for (int64_t b = 0; b < m; ++b) {
+      const v8i kb = v8i{} + keys[b], sb = v8i{} + slots[b];
+      rank -= (kb < ka) | ((kb == ka) & (sb < sa));
     }
-    const int64_t rank = below[0] + below[1] + below[2] + below[3];
-    if (rank < k) best[rank] = v[a];
+    for (int64_t l = 0; l < kLanes && a + l < m; ++l)
+      if (rank[l] < k) out[rank[l]] = slots[a + l];
   }
 }
 
-// Asks the processor to bring a leaf's samples into the cache (its inputs, slots and marks),
+// Asks the processor to bring a leaf's samples into the cache (their inputs and slots),
 // before they are read: the leaves a query reads are known before it reads them.
 inline void fetch_leaf(const Tree& t, int64_t l) {
   const int64_t a = t.start[l], b = t.start[l + 1];
@@ -595,13 +647,13 @@ inline void fetch_leaf(const Tree& t, int64_t l) {
   };
   for (int64_t j = 0; j < t.n; ++j) lines(t.inputs.data() + j * t.count, sizeof(float));
   lines(t.slots.data(), sizeof(int32_t));
-  lines(t.dead.data(), sizeof(int32_t));
 }
 
 // The keys of the tree's eight samples from place p, kTop for those left out.
 template <int NI>
 inline v8i leaf_keys8(const Tree& t, int64_t p, const float* q, const float* w, uint64_t periodic) {
-  return keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | load8(t.dead.data() + p);
+  const v8i out = load8(t.slots.data() + p) >> 31;  // all ones where the sample is left out
+  return keys8<NI>(t.inputs.data(), t.count, p, q, w, periodic) | (out & kTop);
 }
 
 // The tree's search for one query; false where it does not apply (then the full search).
@@ -644,6 +696,7 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
   }
   if (pool.m < k) return false;  // (a tree built for a smaller K)
   pool.pad();
+  pool.keep(pool.group_bound(k));  // (keeps these samples' K smallest)
   const auto [lo, hi] = pool.range();
   const int32_t kth = pool.kth(k, lo, hi, true);  // within 0.4% above these samples' K-th key
   float kth_value;
@@ -665,13 +718,10 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
     const int64_t l = near[i];
     for (int64_t p = t.start[l]; p < t.start[l + 1]; p += kLanes) {
       const v8i key = leaf_keys8<NI>(t, p, q, w, periodic);
-      const int64_t left = t.start[l + 1] - p;
-      unsigned in = lanes_of(key <= kth) & (left >= kLanes ? 0xffu : (1u << left) - 1);
-      while (in) {
-        const int lane = __builtin_ctz(in);
-        in &= in - 1;
-        pool.keys[pool.m] = key[lane], pool.slots[pool.m] = t.slots[p + lane], ++pool.m;
-      }
+      const unsigned in = lanes_of(key <= kth) & first_lanes(t.start[l + 1] - p);
+      store8(pool.keys + pool.m, compress(key, in));
+      store8(pool.slots + pool.m, compress(load8(t.slots.data() + p), in));
+      pool.m += __builtin_popcount(in);
     }
   }
   pool.pad();
@@ -682,10 +732,7 @@ bool nearest_tree(const Tree& t, const float* q, const float* w, uint64_t period
   }
   // The K samples of the smallest (key, slot) among them (K and any tied at the K-th key).
   if (pool.m > 2 * kMaxK) return false;  // a tie of many: the full search
-  int64_t pairs[2 * kMaxK + 4], best[kMaxK];
-  for (int64_t i = 0; i < pool.m; ++i) pairs[i] = pack(pool.keys[i], pool.slots[i]);
-  smallest_of(pairs, pool.m, k, best);
-  for (int64_t j = 0; j < k; ++j) out[j] = static_cast<int32_t>(best[j] & 0xffffffff);
+  smallest_of(pool.keys, pool.slots, pool.m, k, out);
   return true;
 }
 
