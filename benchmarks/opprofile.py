@@ -9,8 +9,8 @@ instruction inside the loop over a trial's steps, found from the HLO's nesting o
 and their trip counts; ``trial`` for the rest. What:
 
 - ``k-NN selection``: the selection of the K nearest samples of an LLR memory, by the compiled
-  kernel of ``vgbp_jax.native`` (an FFI call) or by ``lax.top_k`` (an XLA:CPU runtime call that
-  partially sorts the N values of each row);
+  kernels of ``vgbp_jax.native`` (FFI calls: the selection, and the planner's whole search) or by
+  ``lax.top_k`` (an XLA:CPU runtime call that partially sorts the N values of each row);
 - ``LAPACK``: factorisations and triangular solves (``jnp.linalg``);
 - ``matrix products``: dots, including the fused ones XLA:CPU hands to YNNPACK;
 - ``memory gather / scatter``: reading neighbours out of, and writing samples into, the memories;
@@ -108,6 +108,8 @@ def op_seconds(compiled, args: tuple) -> dict[str, tuple[float, int]]:
     return {k: (v[0], v[1]) for k, v in total.items()}
 
 
+# The compiled kernels' FFI targets: the selection, the planner's search and its preparation.
+KNN_TARGETS = ("vgbp_smallest_k", "vgbp_nearest", "vgbp_prepare")
 LAPACK_OPS = {"lu", "lu_pivots_to_permutation", "triangular_solve", "cholesky", "qr", "svd", "eigh"}
 
 
@@ -115,7 +117,8 @@ def kind(info: dict[str, Any]) -> str:
     """What an instruction does, from its opcode, call target and JAX op name (the path of the
     JAX operations it came from: an op inside ``lu`` is LAPACK bookkeeping, whatever it is)."""
     path = info["op_name"].split("/")
-    if info["target"] == "TopK" or path[-1] == "top_k" or "smallest_k" in info["target"]:
+    target = info["target"]
+    if target == "TopK" or path[-1] == "top_k" or target.startswith(KNN_TARGETS):
         return "k-NN selection"
     if info["target"].startswith("lapack") or LAPACK_OPS.intersection(path):
         return "LAPACK (factorisations, solves)"

@@ -74,6 +74,7 @@ def test_instructions_reads_opcode_target_op_name_and_loops():
     assert opprofile.kind(got) == "k-NN selection"
     ffi = dict(got, target="vgbp_smallest_k_f32", op_name="jit(program)/while/body/ffi_call")
     assert opprofile.kind(ffi) == "k-NN selection"
+    assert opprofile.kind(dict(ffi, target="vgbp_nearest_f32")) == "k-NN selection"  # the planner's
     assert opprofile.kind(dict(got, target="", op_name="jit(f)/lu/while/body/scatter")).startswith(
         "LAPACK"
     )
