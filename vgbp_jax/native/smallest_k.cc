@@ -237,11 +237,11 @@ inline float key_of(const float* x, int64_t size, int64_t n, int64_t i, const fl
 // wrong.
 //
 // Its loops run eight lanes at a time in GCC's and Clang's vector types, which the compiler
-// emits as the processor's vector instructions (-march=native: AVX2 or AVX-512, NEON), with two
+// emits as the processor's vector instructions (-march=native: AVX2 or AVX-512, NEON), with three
 // x86 intrinsics where there is no portable spelling (a fused multiply-add, a comparison's lanes
-// as bits). Keys compare as the bits of their floats, as int32: the keys of finite samples are
-// not negative (the tree holds finite samples only, and a query is finite), and a left-out
-// sample's key is kTop, above every other.
+// as bits, a permute of lanes by index). Keys compare as the bits of their floats, as int32: the
+// keys of finite samples are not negative (the tree holds finite samples only, and a query is
+// finite), and a left-out sample's key is kTop, above every other.
 
 typedef float v8f __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
@@ -386,7 +386,8 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
                 const float* w, int64_t k) {
   t.n = n, t.size = size, t.k = k;
   t.x.assign(x, x + n * size);
-  t.valid.assign(reinterpret_cast<const uint8_t*>(valid), reinterpret_cast<const uint8_t*>(valid) + size);
+  const auto* valid_bytes = reinterpret_cast<const uint8_t*>(valid);
+  t.valid.assign(valid_bytes, valid_bytes + size);
   std::vector<int32_t> order;
   for (int64_t i = 0; i < size; ++i)
     if (valid[i]) order.push_back(static_cast<int32_t>(i));
@@ -408,14 +409,19 @@ void build_tree(Tree& t, const float* x, const bool* valid, int64_t n, int64_t s
     float widest = -1;
     for (int64_t j = 0; j < n; ++j) {
       float lo = std::numeric_limits<float>::infinity(), hi = -lo;
-      for (int64_t p = a; p < b; ++p) lo = std::min(lo, x[j * size + order[p]]), hi = std::max(hi, x[j * size + order[p]]);
+      for (int64_t p = a; p < b; ++p) {
+        const float v = x[j * size + order[p]];
+        lo = std::min(lo, v), hi = std::max(hi, v);
+      }
       const float spread = std::fabs(w[j]) * (hi - lo);
       if (spread > widest) widest = spread, along = j;
     }
     const int64_t mid = a + (b - a) / 2;
     const float* xj = x + along * size;
     std::nth_element(order.begin() + a, order.begin() + mid, order.begin() + b,
-                     [xj](int32_t u, int32_t v) { return xj[u] < xj[v] || (xj[u] == xj[v] && u < v); });
+                     [xj](int32_t u, int32_t v) {
+                       return xj[u] < xj[v] || (xj[u] == xj[v] && u < v);
+                     });
     todo.push_back({mid, b});  // the lower half first
     todo.push_back({a, mid});
   }
