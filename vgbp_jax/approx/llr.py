@@ -206,8 +206,9 @@ def nearest(spec: LLRSpec, mem: LLRMemory, q: Float[Array, " n"], w: Float[Array
     if spec.search is None:
         idx = full_search(mem.x, mem.valid, q, w)
     else:
-        kw = {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
-        idx = spec.search(mem.x, mem.valid, q, w, **kw, default=full_search, token=mem.token)
+        idx = spec.search(
+            mem.x, mem.valid, q, w, **_search_settings(spec), default=full_search, token=mem.token
+        )
     return idx, mem.valid[idx].astype(mem.x.dtype)
 
 
@@ -218,8 +219,12 @@ def prepared(spec: LLRSpec, mem: LLRMemory, w: Float[Array, " n"]) -> LLRMemory:
     ``spec.prepare`` (or where it does not serve), ``mem`` as it is."""
     if spec.prepare is None:
         return mem
-    kw = {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
-    return mem._replace(token=spec.prepare(mem.x, mem.valid, w, **kw))
+    return mem._replace(token=spec.prepare(mem.x, mem.valid, w, **_search_settings(spec)))
+
+
+def _search_settings(spec: LLRSpec) -> dict:
+    """What ``spec.search`` and ``spec.prepare`` are told of the memory's search."""
+    return {"k": spec.neighbours, "periodic": spec.periodic, "metric": spec.metric}
 
 
 def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n m"]) -> Float[Array, "n m"]:
